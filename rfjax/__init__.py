@@ -1,0 +1,39 @@
+"""rfjax: model-free heterogeneous formation control of rotorcraft, batched in JAX.
+
+Liu, Peng, Modares, Kiumarsi and Lewis, "Heterogeneous formation control of multiple
+rotorcrafts with unknown dynamics using reinforcement learning": each follower learns its
+discounted optimal tracking gain by off-policy policy iteration on its own data.
+
+rfjax computes in float64: enable it before use with
+``jax.config.update("jax_enable_x64", True)``.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from . import formation as formation
+from . import learner as learner
+from . import oracle as oracle
+from . import rollout as rollout
+from . import rotorcraft as rotorcraft
+from . import tracking as tracking
+from .formation import Graph as Graph
+from .formation import make_graph as make_graph
+from .learner import LearnResult as LearnResult
+from .learner import Status as Status
+from .learner import learn as learn
+from .learner import status_name as status_name
+from .lqr import DataSettings as DataSettings
+from .lqr import learn_lqr as learn_lqr
+from .oracle import critical_discount as critical_discount
+from .oracle import discount_bound as discount_bound
+from .oracle import discounted_lqr as discounted_lqr
+from .oracle import tracking_lqr as tracking_lqr
+from .oracle import tracking_system as tracking_system
+from .rollout import BellmanData as BellmanData
+from .rollout import collect as collect
+from .tracking import learn_tracking as learn_tracking
+
+try:
+    __version__ = version("rfjax")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0"
