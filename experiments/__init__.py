@@ -1,0 +1,1 @@
+"""Experiment scripts: the scenarios and studies that the ``rfjax`` command runs."""

@@ -1,0 +1,51 @@
+"""Command line: ``rfjax paper | sweep | worst-case`` (also ``python -m rfjax``).
+
+Each command lives in a module of ``experiments/`` that provides ``configure(parser)``
+(declares its options) and ``run(args) -> int``. A bad option is reported before any
+work starts, with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS = {
+    "paper": ("experiments.paper_formation", "the paper's formation experiment: learn, fly, plot, summarise"),
+    "sweep": ("experiments.gamma_study", "Monte Carlo study of the discount bound over random formations"),
+    "worst-case": ("experiments.worst_case", "gradient search for the worst-case critical discount"),
+}
+
+
+class UsageError(ValueError):
+    """A bad command-line option or configuration value; reported with exit code 2."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rfjax", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        sub = commands.add_parser(name, help=help_text, description=module.__doc__,
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+        module.configure(sub)
+        sub.set_defaults(run=module.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        return int(args.run(args) or 0)
+    except UsageError as err:
+        print(f"rfjax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
