@@ -37,7 +37,10 @@ from .rollout import BellmanData
 
 DEFAULT_MAX_ITERS = 30
 DEFAULT_TOL = 1e-9
-DEFAULT_RANK_RTOL = 1e-10
+# Directions below this (relative, after column scaling) count as missing. With singular
+# values ("svd") truly absent directions sit at roundoff (~1e-15) and a single flight's
+# weakest real ones near 1e-11; the triangular diagonals of "qr" reveal rank less sharply.
+DEFAULT_RANK_RTOL = {"qr": 1e-10, "svd": 1e-13}
 DIVERGENCE_LIMIT = 1e8  # |X| or ‖K‖ beyond this: the behaviour policy or the iteration diverged
 
 
@@ -254,7 +257,7 @@ def learn(
     *,
     max_iters: int = DEFAULT_MAX_ITERS,
     tol=DEFAULT_TOL,
-    rank_rtol=DEFAULT_RANK_RTOL,
+    rank_rtol=None,
     method: str = "qr",
     keep_history: bool = False,
 ) -> LearnResult:
@@ -266,7 +269,8 @@ def learn(
     result has shape ``[..., G]`` in front of its fields' own shapes. Nothing of the model
     is used: only the data, the input weight R and K0.
 
-    ``method="qr"`` (default) is the fast reduced-QR scheme, whose ``cond`` is an estimate
+    ``rank_rtol``: relative threshold of the rank decision (default per method, see
+    DEFAULT_RANK_RTOL). ``method="qr"`` (default) is the fast reduced-QR scheme, whose ``cond`` is an estimate
     from the triangular factors' diagonals and whose ``identifiable`` is all-True exactly
     when the data have full rank; ``method="svd"`` is the rank-revealing minimum-norm
     solve, exact ``cond`` and per-entry ``identifiable``. Problems are independent: one
@@ -275,6 +279,7 @@ def learn(
     """
     if method not in _METHODS:
         raise ValueError(f"learn: method must be one of {tuple(_METHODS)}, got {method!r}")
+    rank_rtol = DEFAULT_RANK_RTOL[method] if rank_rtol is None else rank_rtol
     solve = partial(_METHODS[method], max_iters=max_iters, keep_history=keep_history)
     batch = data.max_abs_state.shape
     m, n = jnp.shape(K0)[-2:]

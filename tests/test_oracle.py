@@ -1,0 +1,147 @@
+"""The model-based oracle against scipy and against its defining equations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+from rfjax import formation, oracle, rotorcraft
+
+Q_PAPER, R_PAPER = 100.0 * np.eye(4), np.eye(4)
+
+
+def random_problems(rng, count, n, m, psd_rank=None):
+    A = rng.normal(size=(count, n, n))
+    B = rng.normal(size=(count, n, m))
+    F = rng.normal(size=(count, n, psd_rank or n))
+    Q = F @ np.swapaxes(F, -1, -2)
+    G = rng.normal(size=(count, m, m))
+    R = G @ np.swapaxes(G, -1, -2) + 0.5 * np.eye(m)
+    gamma = rng.uniform(0.0, 3.0, count)
+    return A, B, Q, R, gamma
+
+
+@pytest.mark.parametrize("n, m, psd_rank", [(2, 1, None), (5, 2, None), (8, 3, 2), (12, 4, 4)])
+def test_discounted_lqr_matches_scipy(n, m, psd_rank):
+    rng = np.random.default_rng(n)
+    A, B, Q, R, gamma = random_problems(rng, 16, n, m, psd_rank)  # 64 problems over the four cases
+    P, K = oracle.discounted_lqr(A, B, Q, R, gamma)
+    for i in range(len(A)):
+        P_ref = sl.solve_continuous_are(A[i] - gamma[i] / 2 * np.eye(n), B[i], Q[i], R[i])
+        K_ref = -np.linalg.solve(R[i], B[i].T @ P_ref)
+        assert np.linalg.norm(P[i] - P_ref) <= 1e-8 * np.linalg.norm(P_ref)
+        assert np.linalg.norm(K[i] - K_ref) <= 1e-8 * np.linalg.norm(K_ref)
+        # Riccati residual of the discounted ARE and the guaranteed margin Re λ < γ/2.
+        As = A[i] - gamma[i] / 2 * np.eye(n)
+        Pi = np.asarray(P[i])
+        residual = As.T @ Pi + Pi @ As + Q[i] - Pi @ B[i] @ np.linalg.solve(R[i], B[i].T) @ Pi
+        assert np.linalg.norm(residual) <= 1e-8 * max(1.0, np.linalg.norm(Q[i]))
+        assert np.max(np.linalg.eigvals(A[i] + B[i] @ np.asarray(K[i])).real) < gamma[i] / 2
+
+
+def test_discounted_lqr_broadcasts_gamma():
+    rng = np.random.default_rng(7)
+    A, B, Q, R, _ = random_problems(rng, 1, 4, 2)
+    gammas = np.array([0.1, 0.5, 2.0])
+    P, K = oracle.discounted_lqr(A[0], B[0], Q[0], R[0], gammas)
+    assert P.shape == (3, 4, 4) and K.shape == (3, 2, 4)
+    for j, g in enumerate(gammas):
+        np.testing.assert_allclose(P[j], oracle.discounted_lqr(A[0], B[0], Q[0], R[0], g)[0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("gamma", [0.02, 0.3, 2.0])
+def test_tracking_lqr_equals_full_augmented_solve(gamma):
+    A, B, C = rotorcraft.matrices(rotorcraft.paper_followers())
+    gain = oracle.tracking_lqr(A, B, C, Q_PAPER, R_PAPER, gamma)
+    system = oracle.tracking_system(A, B, C, Q_PAPER)
+    for i in range(5):
+        As = np.asarray(system.A[i]) - gamma / 2 * np.eye(20)
+        D_ref = sl.solve_continuous_are(As, np.asarray(system.B[i]), np.asarray(system.Q[i]), R_PAPER)
+        K_ref = -np.asarray(system.B[i]).T @ D_ref
+        assert np.linalg.norm(gain.K[i] - K_ref) <= 1e-8 * np.linalg.norm(K_ref)
+        assert np.linalg.norm(gain.D[i] - D_ref) <= 1e-8 * np.linalg.norm(D_ref)
+    # The cost weight sees only the output error: Q̄ = C_fsᵀ Q C_fs.
+    X = np.random.default_rng(0).normal(size=20)
+    e = np.asarray(system.C[0]) @ X
+    assert X @ np.asarray(system.Q[0]) @ X == pytest.approx(e @ Q_PAPER @ e)
+
+
+def test_regulator_equations_and_law_9():
+    A, B, C = rotorcraft.matrices(rotorcraft.paper_followers())
+    A_s, C_s = formation.leader_matrices(jnp.float64)
+    chi, Lam = oracle.regulator_equations(A, B, C)
+    np.testing.assert_allclose(A @ chi + B @ Lam, chi @ A_s, atol=1e-10)
+    np.testing.assert_allclose(C @ chi, np.broadcast_to(C_s, (5, 4, 8)), atol=1e-12)
+    # Law (9) with any stabilising K̂_f has zero steady-state error: its bias matrix vanishes.
+    K_hat = oracle.tracking_lqr(A, B, C, Q_PAPER, R_PAPER, 0.1).K_f
+    K = oracle.regulator_gain(K_hat, chi, Lam)
+    E = oracle.tracking_bias(A, B, C, K[..., :12], K[..., 12:])
+    assert np.max(np.abs(E)) < 1e-9
+
+
+def test_tracking_bias_solves_its_sylvester_equation_and_grows_with_gamma():
+    A, B, C = rotorcraft.matrices(rotorcraft.paper_followers())
+    A_s, C_s = formation.leader_matrices(jnp.float64)
+    speed = np.array([0, 0, 0, 0, 10, 10, 4, 0.0])
+    biases = []
+    for gamma in (0.01, 0.1, 1.0):
+        gain = oracle.tracking_lqr(A, B, C, Q_PAPER, R_PAPER, gamma)
+        E = np.asarray(oracle.tracking_bias(A, B, C, gain.K_f, gain.K_s))
+        # Π from E: check (A + B K_f) Π + B K_s = Π A_s through an independent solve.
+        for i in range(5):
+            Acl = np.asarray(A[i] + B[i] @ gain.K_f[i])
+            Pi = sl.solve_sylvester(Acl, -np.asarray(A_s), -np.asarray(B[i] @ gain.K_s[i]))
+            np.testing.assert_allclose(E[i], np.asarray(C[i]) @ Pi - np.asarray(C_s), atol=1e-9)
+        biases.append(np.linalg.norm(E @ speed, axis=-1))
+    biases = np.array(biases)
+    assert np.all(np.diff(biases, axis=0) > 0)  # every follower's bias grows with γ
+
+
+def test_discount_bound_is_zero_for_rotorcraft_and_correct_otherwise():
+    A, B, C = rotorcraft.matrices(rotorcraft.paper_followers())
+    np.testing.assert_array_equal(np.asarray(oracle.discount_bound(B, C, Q_PAPER, R_PAPER)), 0.0)
+    rng = np.random.default_rng(3)
+    B = rng.normal(size=(4, 2))
+    C = rng.normal(size=(2, 4))
+    Q = np.diag([2.0, 3.0])
+    R = np.diag([1.0, 4.0])
+    M = B @ np.linalg.inv(R) @ B.T @ C.T @ Q @ C
+    expected = 2 * np.sqrt(np.max(np.abs(np.linalg.eigvals(M))))
+    assert float(oracle.discount_bound(B, C, Q, R)) == pytest.approx(expected, rel=1e-10)
+
+
+def scipy_margin(A, B, C, gamma):
+    n = A.shape[0]
+    P = sl.solve_continuous_are(A - gamma / 2 * np.eye(n), B, C.T @ Q_PAPER @ C, R_PAPER)
+    return np.max(np.linalg.eigvals(A - B @ B.T @ P).real)
+
+
+def test_critical_discount_brackets_the_loss_of_stability():
+    A, B, C = (np.asarray(x) for x in rotorcraft.matrices(rotorcraft.paper_followers()))
+    gamma_c = np.asarray(oracle.critical_discount(A, B, C, Q_PAPER, R_PAPER))
+    # The slow helicopter loses stability at a finite discount; the fast multirotors never do.
+    assert np.isfinite(gamma_c[0]) and np.all(np.isinf(gamma_c[1:]))
+    g = gamma_c[0]
+    assert scipy_margin(A[0], B[0], C[0], g * (1 - 1e-6)) < 0 <= scipy_margin(A[0], B[0], C[0], g * (1 + 1e-6))
+    for gamma in np.linspace(0.01, g * 0.999, 25):  # Hurwitz all the way below γ_c
+        assert scipy_margin(A[0], B[0], C[0], gamma) < 0
+    for i in range(1, 5):
+        assert scipy_margin(A[i], B[i], C[i], 500.0) < 0
+
+
+def test_care_derivative_matches_finite_differences():
+    rng = np.random.default_rng(11)
+    A, B, Q, R, _ = random_problems(rng, 1, 4, 2)
+    A, B, Q, R = A[0], B[0], Q[0], R[0]
+    dA = rng.normal(size=A.shape)
+
+    def f(t):
+        return oracle.discounted_lqr(A + t * dA, B, Q, R, 0.3)[0]
+
+    _, tangent = jax.jvp(f, (0.0,), (1.0,))
+    h = 1e-6
+    fd = (f(h) - f(-h)) / (2 * h)
+    np.testing.assert_allclose(tangent, fd, rtol=1e-6, atol=1e-8)
+    grad = jax.grad(lambda t: jnp.sum(f(t) ** 2))(0.0)
+    assert float(grad) == pytest.approx(float(jnp.sum(2 * f(0.0) * tangent)), rel=1e-8)

@@ -1,0 +1,107 @@
+"""Data collection: the recorded data satisfy the Bellman equation (28) of the true model,
+and the RK4-stage quadrature agrees with an independent high-accuracy integration."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.integrate as si
+import scipy.linalg as sl
+
+from rfjax import rollout
+from rfjax._vech import off_diagonal_weights, vech_indices
+
+STEPS, INTERVALS, DT = 40, 10, 0.0025  # ρ·dt ≈ 0.025 (ρ: plant and exploration rates)
+
+
+def plant(seed=0, n=4, m=2):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n)) - 2.0 * np.eye(n)
+    B = rng.normal(size=(n, m))
+    C = rng.normal(size=(3, n))
+    Q = np.diag([1.0, 2.0, 3.0])
+    K0 = 0.1 * rng.normal(size=(m, n))
+    return A, B, C, Q, K0
+
+
+def run(A, B, C, Q, K0, gammas, episodes=2):
+    X0 = jax.random.normal(jax.random.PRNGKey(5), (episodes, A.shape[0]))
+    data = rollout.collect(
+        A, B, C, Q, K0, X0, jnp.asarray(gammas), jax.random.PRNGKey(9), DT, 0.7,
+        steps_per_interval=STEPS, intervals=INTERVALS,
+    )  # fmt: skip
+    return data, X0
+
+
+def test_data_satisfy_the_bellman_equation_of_the_true_model():
+    A, B, C, Q, K0 = plant()
+    R = np.diag([1.0, 0.5])
+    gammas = [0.0, 0.4, 1.5]
+    data, _ = run(A, B, C, Q, K0, gammas)
+    n = A.shape[0]
+    w2 = off_diagonal_weights(n)
+    rows, cols = vech_indices(n)
+    for j, gamma in enumerate(gammas):
+        Acl = A + B @ K0 - gamma / 2 * np.eye(n)
+        D = sl.solve_continuous_lyapunov(Acl.T, -(C.T @ Q @ C + K0.T @ R @ K0))  # value of K0
+        H = -B.T @ D  # = R K^1
+        Ixx = np.zeros((data.int_xx.shape[1], n, n))
+        Ixx[:, rows, cols] = data.int_xx[j]
+        Ixx[:, cols, rows] = data.int_xx[j]
+        lhs = (data.delta_xx[j] * w2) @ D[rows, cols]
+        lhs += 2 * np.einsum("iqa,aq->i", data.int_xu[j], H) - 2 * np.einsum("ap,ipq,aq->i", K0, Ixx, H)
+        rhs = -data.int_cost[j] - np.einsum("ipq,pq->i", Ixx, K0.T @ R @ K0)
+        scale = np.abs(data.int_cost[j]) + np.abs(lhs)
+        assert np.max(np.abs(lhs - rhs) / scale) < 1e-8
+
+
+def test_quadrature_matches_independent_integration():
+    A, B, C, Q, K0 = plant(1)
+    gammas = [0.0, 0.8]
+    data, X0 = run(A, B, C, Q, K0, gammas, episodes=1)
+    n, m = B.shape
+    nu = rollout.sinusoids(jax.random.fold_in(jax.random.PRNGKey(9), 0), m, 0.7)
+    amp, freq, phase = (np.asarray(x) for x in nu)
+    T = STEPS * DT
+
+    def rhs(t, z, t0, gamma):
+        X = z[:n]
+        u = K0 @ X + np.sum(amp * np.sin(freq * t + phase), axis=-1)
+        w = np.exp(-gamma * (t - t0))
+        e = C @ X
+        integrands = [w * np.outer(X, X)[np.triu_indices(n)], w * np.outer(X, u).ravel(), [w * e @ Q @ e]]
+        return np.concatenate([A @ X + B @ u, *integrands])
+
+    for j, gamma in enumerate(gammas):
+        X = np.asarray(X0[0])
+        for i in range(INTERVALS):
+            t0 = i * T
+            z0 = np.concatenate([X, np.zeros(n * (n + 1) // 2 + n * m + 1)])
+            sol = si.solve_ivp(rhs, (t0, t0 + T), z0, args=(t0, gamma), method="DOP853", rtol=1e-12, atol=1e-14)
+            z = sol.y[:, -1]
+            X_end = z[:n]
+            nv = n * (n + 1) // 2
+            np.testing.assert_allclose(data.int_xx[j, i], z[n : n + nv], rtol=1e-7, atol=1e-10)
+            np.testing.assert_allclose(data.int_xu[j, i].ravel(), z[n + nv : -1], rtol=1e-7, atol=1e-10)
+            np.testing.assert_allclose(data.int_cost[j, i], z[-1], rtol=1e-7)
+            delta = np.exp(-gamma * T) * np.outer(X_end, X_end) - np.outer(X, X)
+            np.testing.assert_allclose(data.delta_xx[j, i], delta[np.triu_indices(n)], rtol=1e-6, atol=1e-9)
+            X = X_end
+
+
+def test_gamma_vector_shares_one_trajectory():
+    A, B, C, Q, K0 = plant(2)
+    together, _ = run(A, B, C, Q, K0, [0.2, 1.0])
+    alone, _ = run(A, B, C, Q, K0, [1.0])
+    for field in ("delta_xx", "int_xx", "int_xu", "int_cost"):
+        np.testing.assert_allclose(getattr(together, field)[1], getattr(alone, field)[0], rtol=1e-13, atol=1e-15)
+    assert together.delta_xx.shape == (2, 2 * INTERVALS, 10)
+
+
+def test_exploration_is_seeded_with_the_documented_rms():
+    nu = rollout.sinusoids(jax.random.PRNGKey(0), 3, 2.0)
+    again = rollout.sinusoids(jax.random.PRNGKey(0), 3, 2.0)
+    np.testing.assert_array_equal(nu.frequency, again.frequency)
+    assert np.all((nu.frequency >= rollout.OMEGA_MIN) & (nu.frequency <= rollout.OMEGA_MAX))
+    t = jnp.linspace(0.0, 4000.0, 400_001)
+    rms = np.sqrt(np.mean(np.asarray(jax.vmap(nu)(t)) ** 2, axis=0))
+    np.testing.assert_allclose(rms, 2.0, rtol=0.05)
