@@ -10,6 +10,7 @@ rfjax computes in float64: enable it before use with
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import flight as flight
 from . import formation as formation
 from . import learner as learner
 from . import oracle as oracle
