@@ -11,9 +11,10 @@ from __future__ import annotations
 import argparse
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from .cli import UsageError
 
@@ -106,7 +107,10 @@ def nonnegative_int(flag: str, value) -> int:
 def gamma_list(flag: str, value) -> list[float]:
     """A list of discount factors, each finite and > 0 (given as a list or parsed text)."""
     if isinstance(value, str):
-        value = parse_gammas(value)
+        try:
+            value = parse_gammas(value)
+        except ValueError as err:
+            raise UsageError(f"{flag}: cannot read {value!r} ({err})") from None
     if not isinstance(value, (list, tuple)) or not value:
         raise UsageError(f"{flag}: must be a non-empty list of discount factors, got {value!r}")
     out = []

@@ -25,14 +25,16 @@ loop; ``status`` says which stop fired.
 from __future__ import annotations
 
 import enum
+import math
 from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 
-from ._vech import off_diagonal_weights, unvech, vech
+from ._vech import off_diagonal_weights, unvech, vech, vech_indices
 from .rollout import BellmanData
 
 DEFAULT_MAX_ITERS = 30
@@ -92,10 +94,15 @@ def _column_scale(M):
 
 
 def _lstsq_qr(M, b):
-    """min ‖M x - b‖ by column scaling and Householder QR; also |diag R| for the rank estimate."""
+    """min ‖M x - b‖ by column scaling and Householder QR; also |diag R| for the rank estimate.
+
+    The QR of [M | b] carries Qᵀb in its last column, so Q itself is never formed.
+    """
     s = _column_scale(M)
-    Qm, Rm = jnp.linalg.qr(M / s, mode="reduced")
-    x = jsl.solve_triangular(Rm, Qm.T @ b, lower=False)
+    k = M.shape[1]
+    Rb = jnp.linalg.qr(jnp.concatenate([M / s, b[:, None]], axis=1), mode="r")
+    Rm = Rb[:k, :k]
+    x = jsl.solve_triangular(Rm, Rb[:k, k], lower=False)
     return x / s, jnp.abs(jnp.diag(Rm))
 
 
@@ -136,14 +143,28 @@ def _status(finite, diverged, rank, unknowns, change, tol, K):
     return status.astype(jnp.int32)
 
 
-def _gain_terms(Ixx_hat, K, R):
-    """The K-dependent parts of eq. (28): coefficient of H in ⟨K Ixx, H⟩, and ⟨KᵀRK, Ixx⟩.
+def _symmetric_rows(cols, n: int):
+    """Row r of ``cols [r, nv]`` is vech2(S_r) of a symmetric S_r; returns S_r[p, q] at ``[p, r, q]``.
 
-    ``Ixx_hat [r, n, n]`` is symmetric in its last two axes.
+    The layout makes ⟨S_r, Kᵀ H⟩'s coefficient of H one matrix product, K @ ·, for all rows.
+    Built by a gather (a scatter, as in unvech, is much slower on CPU).
+    """
+    rows, cols_ = vech_indices(n)
+    position = np.zeros((n, n), dtype=np.int32)
+    position[rows, cols_] = position[cols_, rows] = np.arange(rows.size)
+    full = jnp.take(cols / off_diagonal_weights(n), position.reshape(-1), axis=1)  # [r, n*n]
+    return jnp.swapaxes(full.reshape(-1, n, n), 0, 1)
+
+
+def _gain_terms(cols, S_rows, K, R):
+    """The K-dependent parts of eq. (28) for rows vech2(S_r) in ``cols [r, nv]``.
+
+    Returns the coefficient of vec(H) in ⟨K S_r, H⟩ (``[r, m n]``, column a*n + q) and
+    ⟨KᵀRK, S_r⟩ (``[r]``); ``S_rows = _symmetric_rows(cols, n)``.
     """
     m, n = K.shape
-    coeff = jnp.einsum("rpq,ap->raq", Ixx_hat, K).reshape(-1, m * n)
-    return coeff, jnp.einsum("rpq,pq->r", Ixx_hat, K.T @ R @ K)
+    coeff = (K @ S_rows.reshape(n, -1)).reshape(m, -1, n)  # [a, r, q]
+    return jnp.swapaxes(coeff, 0, 1).reshape(-1, m * n), cols @ vech(K.T @ R @ K)
 
 
 def _finite_data(data: BellmanData):
@@ -162,10 +183,10 @@ def _learn_qr(data: BellmanData, R, K0, *, max_iters, tol, rank_rtol, keep_histo
     R11, R12 = Rz[:nv, :nv], Rz[:nv, nv:]
     G = Rz[nv:, nv:] * s[nv:]  # G w_rest = R22 (s ⊙ w_rest)
     G_U, G_I, g_c = G[:, : m * n], G[:, m * n : m * n + nv], G[:, -1]
-    G_hat = unvech(G_I / off_diagonal_weights(n), n)  # Σ_pq Ĝ[:, p, q] S_pq = G_I · vech(S)
+    G_rows = _symmetric_rows(G_I, n)
 
     def reduced_problem(K):
-        coeff, quad = _gain_terms(G_hat, K, R)
+        coeff, quad = _gain_terms(G_I, G_rows, K, R)
         return 2.0 * (G_U - coeff), -(quad + g_c)
 
     r11 = jnp.abs(jnp.diag(R11))
@@ -200,10 +221,10 @@ def _learn_svd(data: BellmanData, R, K0, *, max_iters, tol, rank_rtol, keep_hist
     m, n = K0.shape
     Z, finite = _finite_data(data)
     Dcols, U, Icols, cost = Z[:, :nv], Z[:, nv : nv + m * n], Z[:, nv + m * n : -1], Z[:, -1]
-    Ixx_hat = unvech(Icols / off_diagonal_weights(n), n)
+    I_rows = _symmetric_rows(Icols, n)
 
     def regressor(K):
-        coeff, quad = _gain_terms(Ixx_hat, K, R)
+        coeff, quad = _gain_terms(Icols, I_rows, K, R)
         M = jnp.concatenate([Dcols, 2.0 * (U - coeff)], axis=1)
         return M, -(cost + quad)
 
@@ -282,19 +303,28 @@ def learn(
     rank_rtol = DEFAULT_RANK_RTOL[method] if rank_rtol is None else rank_rtol
     solve = partial(_METHODS[method], max_iters=max_iters, keep_history=keep_history)
     batch = data.max_abs_state.shape
+    size, gammas = math.prod(batch), data.delta_xx.shape[len(batch)]
     m, n = jnp.shape(K0)[-2:]
     R = jnp.broadcast_to(R, batch + (m, m))
     K0 = jnp.broadcast_to(K0, batch + (m, n))
     tol = jnp.broadcast_to(jnp.asarray(tol, jnp.float64), batch)
     rank_rtol = jnp.broadcast_to(jnp.asarray(rank_rtol, jnp.float64), batch)
 
-    def per_problem(data, R, K0, tol, rank_rtol):
-        def per_gamma(dxx, ixx, ixu, ic):
-            one = BellmanData(dxx, ixx, ixu, ic, None, data.max_abs_state)
-            return solve(one, R, K0, tol=tol, rank_rtol=rank_rtol)
+    def per_gamma(x):  # [..., G, *s] -> [size G, *s]
+        return x.reshape((size * gammas,) + x.shape[len(batch) + 1 :])
 
-        return jax.vmap(per_gamma)(data.delta_xx, data.int_xx, data.int_xu, data.int_cost)
+    def per_problem(x):  # [..., *s] -> [size G, *s], repeated for each γ
+        shape = x.shape[len(batch) :]
+        return jnp.broadcast_to(x.reshape((size, 1) + shape), (size, gammas) + shape).reshape((size * gammas,) + shape)
 
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[len(batch) :]), (data, R, K0, tol, rank_rtol))
-    out = jax.vmap(per_problem)(*flat)
-    return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
+    def one(args):
+        dxx, ixx, ixu, ic, peak, R, K0, tol, rank_rtol = args
+        return solve(BellmanData(dxx, ixx, ixu, ic, None, peak), R, K0, tol=tol, rank_rtol=rank_rtol)
+
+    fields = (data.delta_xx, data.int_xx, data.int_xu, data.int_cost)
+    args = tuple(map(per_gamma, fields)) + tuple(map(per_problem, (data.max_abs_state, R, K0, tol, rank_rtol)))
+    # One (problem, γ) at a time rather than one vmapped batch: on CPU each keeps its working
+    # set in cache, which is faster (bench/README.md), and every LAPACK call stays unbatched
+    # (batched QR inside a multi-device shard_map can hang, DESIGN §6).
+    out = jax.lax.map(one, args)
+    return jax.tree.map(lambda x: x.reshape(batch + (gammas,) + x.shape[1:]), out)

@@ -16,6 +16,12 @@ right-hand sides do not depend on the accumulators). A quadrature that differs f
 integrator would leave its error in the learned gain. One trajectory serves every γ:
 only the weights e^{-γ(τ-t)} change.
 
+How, for speed: with u = K0 X + ν the RK4 step is linear in X and in ν at the step's three
+stage times, so it is applied as fixed matrices (:func:`_rk4_maps`, the RK4 formulas
+applied to unit vectors, so the same integrator to roundoff). Only X_{k+1} = Φ X_k + Γ w_k
+runs step by step, for all episodes of a problem at once; the stage states and inputs of
+a whole interval, and their weighted sums, are then a few matrix products.
+
 Exploration: each input channel gets ν_j(t) = a Σ_k sin(ω_jk t + φ_jk), with
 ``n_freq`` frequencies drawn log-uniformly in [OMEGA_MIN, OMEGA_MAX] rad/s, phases
 uniform in [0, 2π) and a = noise_scale·sqrt(2/n_freq), so that each channel has RMS
@@ -74,37 +80,34 @@ def sinusoids(key, m: int, noise_scale, n_freq: int = N_FREQ, dtype=jnp.float64)
     return Exploration(amplitude, jnp.exp(log_w), phase)
 
 
-def _interval(A, B, C, Q, K0, nu, X, t0, h, weights, steps: int):
-    """RK4 over one interval of ``steps`` steps; returns the end state and the interval data."""
+def _rk4_maps(A, B, K0, h):
+    """One RK4 step of Ẋ = A X + B u, u = K0 X + ν(t), as linear maps of z = [X, ν(t), ν(t+h/2), ν(t+h)].
 
-    def rate(X, t):
-        u = K0 @ X + nu(t)
-        return A @ X + B @ u, u
+    The step is linear in z, so applying it to the unit vectors gives its matrices exactly:
+    ``step [n, n+3m]`` (z to X(t+h)) and ``stages [4(n+m), n+3m]`` (z to the four stage
+    states, then the four stage inputs u = K0 X_s + ν(t_s)). The stages are those of RK4
+    itself, so the accumulators below integrate exactly as RK4 would (module docstring).
+    """
+    n, m = B.shape
 
-    def step(X, j):
-        t = t0 + j * h
-        X1 = X
-        k1, u1 = rate(X1, t)
+    def rk4(z):
+        X, nu1, nu2, nu4 = z[:n], z[n : n + m], z[n + m : n + 2 * m], z[n + 2 * m :]
+
+        def rate(X, nu):
+            u = K0 @ X + nu
+            return A @ X + B @ u, u
+
+        k1, u1 = rate(X, nu1)
         X2 = X + 0.5 * h * k1
-        k2, u2 = rate(X2, t + 0.5 * h)
+        k2, u2 = rate(X2, nu2)
         X3 = X + 0.5 * h * k2
-        k3, u3 = rate(X3, t + 0.5 * h)
+        k3, u3 = rate(X3, nu2)
         X4 = X + h * k3
-        k4, u4 = rate(X4, t + h)
+        k4, u4 = rate(X4, nu4)
         X_next = X + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        stages = jnp.stack([X1, X2, X3, X4])
-        inputs = jnp.stack([u1, u2, u3, u4])
-        return X_next, (stages, inputs)
+        return X_next, jnp.concatenate([X, X2, X3, X4, u1, u2, u3, u4])
 
-    X_end, (stages, inputs) = jax.lax.scan(step, X, jnp.arange(steps))
-    stages = stages.reshape(-1, X.shape[-1])  # [steps*4, n]
-    inputs = inputs.reshape(-1, inputs.shape[-1])  # [steps*4, m]
-    errors = stages @ C.T
-    cost = jnp.einsum("kp,pq,kq->k", errors, Q, errors)
-    int_xx = weights @ vech_outer(stages)  # [G, nv]
-    int_xu = jnp.einsum("gk,ki,ka->gia", weights, stages, inputs)
-    int_cost = weights @ cost
-    return X_end, (int_xx, int_xu, int_cost, jnp.max(jnp.abs(stages)))
+    return jax.vmap(rk4, out_axes=1)(jnp.eye(n + 3 * m, dtype=A.dtype))
 
 
 def _stage_weights(gamma, h, steps: int):
@@ -114,35 +117,81 @@ def _stage_weights(gamma, h, steps: int):
     return (quad.reshape(-1)[None, :] * jnp.exp(-gamma[:, None] * offsets.reshape(-1)[None, :])).astype(h.dtype)
 
 
-def _episode(A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, steps: int, intervals: int, n_freq: int):
-    nu = sinusoids(key, B.shape[-1], noise_scale, n_freq, dtype=A.dtype)
-    weights = _stage_weights(gamma, dt, steps)
+def _exploration_samples(nu: Exploration, T, h, steps: int, intervals: int):
+    """ν at t = i T + j h/2 (interval i, j = 0..2 steps) for every episode: ``[I, E, 2 steps + 1, m]``.
+
+    By the addition theorem, sin(ω(iT + τ) + φ) = sin(ω iT + φ) cos(ωτ) + cos(ω iT + φ) sin(ωτ):
+    a few sines per interval instead of one per sample.
+    """
+    start = nu.frequency[..., None] * (jnp.arange(intervals) * T) + nu.phase[..., None]  # [E, m, F, I]
+    offset = nu.frequency[..., None] * (0.5 * h * jnp.arange(2 * steps + 1))  # [E, m, F, J]
+    amplitude = nu.amplitude[..., None]
+    return jnp.einsum("emfi,emfj->iejm", jnp.sin(start), amplitude * jnp.cos(offset)) + jnp.einsum(
+        "emfi,emfj->iejm", jnp.cos(start), amplitude * jnp.sin(offset)
+    )
+
+
+def _upper(M):
+    """vech of ``[..., n, n]`` by static slices (a gather is slower on CPU)."""
+    return jnp.concatenate([M[..., i, i:] for i in range(M.shape[-1])], axis=-1)
+
+
+def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, steps: int, intervals: int, n_freq: int):
+    """All E episodes of one problem (``X0 [E, n]``, ``keys [E]``); fields ``[G, E*intervals, ...]``.
+
+    Per interval, the RK4 recurrence X_{k+1} = Φ X_k + Γ w_k (w_k: the exploration at the
+    step's three stage times) is the only sequential part; the stage states and inputs of
+    all steps and episodes follow from (X_k, w_k) by one matrix product, and the weighted
+    sums of the accumulators by batched products over the stages.
+    """
+    n, m = B.shape
+    E = X0.shape[0]
+    nu = jax.vmap(lambda k: sinusoids(k, m, noise_scale, n_freq, dtype=A.dtype))(keys)  # fields [E, m, F]
+    weights = _stage_weights(gamma, dt, steps)  # [G, 4 steps]
     T = steps * dt
+    step_map, stage_map = _rk4_maps(A, B, K0, dt)
+    Phi_t, Gam_t = step_map[:, :n].T, step_map[:, n:].T
+    Sx_t, Sw_t = stage_map[: 4 * n, :n].T, stage_map[: 4 * n, n:].T  # z -> stage states
+    Ux_t, Uw_t = stage_map[4 * n :, :n].T, stage_map[4 * n :, n:].T  # z -> stage inputs
+    samples = _exploration_samples(nu, T, dt, steps, intervals)
+    w = jnp.concatenate([samples[:, :, 0:-1:2], samples[:, :, 1::2], samples[:, :, 2::2]], axis=-1)  # [I, E, steps, 3m]
+    forcing = jnp.swapaxes(w @ Gam_t, 1, 2)  # [I, steps, E, n]
 
-    def one_interval(X, i):
-        X_end, data = _interval(A, B, C, Q, K0, nu, X, i * T, dt, weights, steps)
-        return X_end, (X, X_end) + data
+    def one_interval(X, interval):
+        w_i, forcing_i = interval
 
-    _, (X_start, X_end, int_xx, int_xu, int_cost, peak) = jax.lax.scan(one_interval, X0, jnp.arange(intervals))
-    discount = jnp.exp(-gamma * T)[:, None, None]  # [G, 1, 1]
-    delta_xx = discount * vech_outer(X_end)[None] - vech_outer(X_start)[None]
-    # scan stacks intervals first: move the γ axis to the front.
-    move = partial(jnp.moveaxis, source=1, destination=0)
-    return delta_xx, move(int_xx), move(int_xu), move(int_cost), jnp.max(peak)
+        def step(X, g):
+            return X @ Phi_t + g, X
+
+        X_end, Xk = jax.lax.scan(step, X, forcing_i)
+        Xk = jnp.swapaxes(Xk, 0, 1)  # [E, steps, n]
+        stages = (Xk @ Sx_t + w_i @ Sw_t).reshape(E, 4 * steps, n)  # step-major, then stage
+        inputs = (Xk @ Ux_t + w_i @ Uw_t).reshape(E, 4 * steps, m)
+        errors = stages @ C.T
+        cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [E, 4 steps]
+        weighted = weights[:, None, :, None] * stages[None]  # [G, E, 4 steps, n]
+        int_xx = _upper(jnp.einsum("geki,ekj->geij", weighted, stages))
+        int_xu = jnp.einsum("geki,eka->geia", weighted, inputs)
+        return X_end, (X, X_end, int_xx, int_xu, weights @ cost.T, jnp.max(jnp.abs(stages)))
+
+    _, (X_start, X_end, int_xx, int_xu, int_cost, peak) = jax.lax.scan(one_interval, X0, (w, forcing))
+    discount = jnp.exp(-gamma * T)[:, None, None, None]
+    delta_xx = discount * vech_outer(X_end)[None] - vech_outer(X_start)[None]  # [G, I, E, nv]
+
+    def rows(x):  # [G, I, E, ...] -> [G, E*I, ...], episode-major
+        x = jnp.swapaxes(x, 1, 2)
+        return x.reshape(x.shape[:1] + (-1,) + x.shape[3:])
+
+    gamma_first = partial(jnp.moveaxis, source=1, destination=0)  # scan stacks intervals first
+    return BellmanData(
+        rows(delta_xx), rows(gamma_first(int_xx)), rows(gamma_first(int_xu)), rows(gamma_first(int_cost)), gamma,
+        jnp.max(peak),
+    )  # fmt: skip
 
 
 def _collect(A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, *, steps_per_interval, intervals, n_freq=N_FREQ):
     keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(X0.shape[0]))
-    run = partial(_episode, steps=steps_per_interval, intervals=intervals, n_freq=n_freq)
-    delta_xx, int_xx, int_xu, int_cost, peak = jax.vmap(
-        run, in_axes=(None, None, None, None, None, 0, None, 0, None, None)
-    )(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale)
-
-    def rows(x):  # [E, G, N_e, ...] -> [G, E*N_e, ...]
-        x = jnp.moveaxis(x, 0, 1)
-        return x.reshape(x.shape[:1] + (-1,) + x.shape[3:])
-
-    return BellmanData(rows(delta_xx), rows(int_xx), rows(int_xu), rows(int_cost), gamma, jnp.max(peak))
+    return _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, steps_per_interval, intervals, n_freq)
 
 
 _STATIC = ("steps_per_interval", "intervals", "n_freq")
@@ -160,12 +209,14 @@ recompile). Rows are episode-major: row ``e * intervals + i``.
 
 def _collect_batch(A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, *, steps_per_interval, intervals, n_freq=N_FREQ):
     one = partial(_collect, steps_per_interval=steps_per_interval, intervals=intervals, n_freq=n_freq)
-    return jax.vmap(one)(A, B, C, Q, K0, X0, gamma, key, dt, noise_scale)
+    # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
+    # CPU each keeps its working set in cache, which is faster (bench/README.md).
+    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, key, dt, noise_scale))
 
 
 collect_batch = jax.jit(_collect_batch, static_argnames=_STATIC)
 collect_batch.__doc__ = """:func:`collect` for a batch of problems stacked on a leading axis of every argument.
 
-One compiled call integrates every problem at once (all agents, draws and discount
-factors); outputs have the leading axis in front of BellmanData's shapes.
+One compiled call integrates every problem (all agents, draws and discount factors),
+one problem after another; outputs have the leading axis in front of BellmanData's shapes.
 """

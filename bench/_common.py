@@ -1,0 +1,113 @@
+"""What every benchmark here shares: the environment it ran in, repeat-and-median timing,
+peak memory, the machine's measured matmul rate and the FLOP model of one problem.
+
+Import this module before numpy or jax: it sets ``OPENBLAS_NUM_THREADS=1`` unless the
+caller chose a value (DESIGN §6: LAPACK runs through OpenBLAS, whose threads fight XLA's
+for the two cores; one thread is faster here, and far faster when the machine is shared).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import resource
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def use_cpu_devices(count: int) -> None:
+    """Split the CPU into ``count`` XLA devices (before anything runs): one core each when
+    every computation is one problem after another, as rfjax's collect_batch and learn are."""
+    jax.config.update("jax_num_cpu_devices", count)
+
+
+def environment() -> dict:
+    """Date, machine, device and thread counts, and the load the machine was under."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "machine": f"{cpu}, {os.cpu_count()} cores",
+        "jax": jax.__version__,
+        "devices": [str(d) for d in jax.devices()],
+        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+        "load_average_1min": os.getloadavg()[0],
+    }
+
+
+def print_environment() -> dict:
+    """Print :func:`environment` (before anything is timed) and return it."""
+    env = environment()
+    print("environment:")
+    for key, value in env.items():
+        print(f"  {key}: {value}")
+    return env
+
+
+def timed(fn, *args, repeats: int):
+    """Median and all wall times of ``fn(*args)`` (blocked until ready), after one warm-up call.
+
+    Returns ``(median_s, times, first_call_s, last_output)``; the first call includes
+    compilation, so ``first_call_s - median_s`` is the compile time.
+    """
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)), times, first, out
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def matmul_rate(size: int = 1024, repeats: int = 5) -> float:
+    """Measured float64 matmul rate of this process's default device [GFLOP/s] (the FLOP limit)."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (size, size), jnp.float64)
+    median, *_ = timed(jax.jit(lambda a: a @ a), a, repeats=repeats)
+    return 2.0 * size**3 / median / 1e9
+
+
+def problem_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, iterations: float, gammas: int = 1):
+    """FLOPs of one problem, by the leading terms of what rollout.py and learner.py compute.
+
+    Collection, per RK4 step of one episode: the recurrence and its forcing 2n² + 6mn, the
+    stage states and inputs 8(n+m)(n+3m), and per γ the accumulators of the four stages
+    4(2n² + 2nm + 2pn + n). Learning, per γ: the Householder QR of the rows × c data matrix
+    (c = 2 n(n+1)/2 + mn + 1), 4 r c k - 2 (r+c) k² + 4k³/3 with k = min(r, c), then per
+    iteration (and once more at the end) the QR of the (rows - n(n+1)/2) × (mn+1) reduced
+    problem and its coefficient product 2 m n² (rows - n(n+1)/2).
+    """
+    nv = n * (n + 1) // 2
+    per_step = 2 * n * n + 6 * m * n + 8 * (n + m) * (n + 3 * m) + gammas * 4 * (2 * n * n + 2 * n * m + 2 * p * n + n)
+    collection = rows * steps_per_interval * per_step
+    cols = 2 * nv + m * n + 1
+    k = min(rows, cols)
+    data_qr = 4 * rows * cols * k - 2 * (rows + cols) * k * k + (4 / 3) * k**3
+    r, c = max(rows - nv, m * n), m * n + 1
+    per_iteration = 2 * r * c * c - (2 / 3) * c**3 + 2 * m * n * n * r
+    learning = gammas * (data_qr + (iterations + 1) * per_iteration)
+    return {"collection": float(collection), "learning": float(learning), "total": float(collection + learning)}
+
+
+def print_json(result: dict) -> None:
+    print(json.dumps(result, indent=2, default=float))

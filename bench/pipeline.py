@@ -1,0 +1,246 @@
+"""Headline benchmark: random five-follower formations, the augmented 20-state tracking problem.
+
+Side by side, in one run, on the same problems and data settings (TRACKING_SETTINGS):
+
+1. rfjax: data collection, learning and the stability check of A + B K_f, for the whole
+   batch, in fixed-size chunks of draws (the last one padded, so nothing recompiles);
+2. the reference a user would otherwise write (bench/reference.py: solve_ivp with
+   Kronecker accumulators per interval, numpy.linalg.lstsq per iteration), one agent at a
+   time, on the first few problems, from the same initial states and exploration;
+3. scipy.linalg.solve_continuous_are on every problem with the model known (the bar a
+   model-free learner is held to).
+
+Validation comes first: every learned gain against the oracle (core error bar 1e-5 for
+paper-type followers), every status converged, the learned followers stable exactly where
+the oracle's are. Then the timed passes: median of ``--repeats``. Compile time is
+reported apart, and so is a check that neither new chunks nor a new γ recompile.
+
+    python bench/pipeline.py                 # 100 draws (500 problems), a few minutes
+    python bench/pipeline.py --draws 1000    # the 1,000-draw target
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common  # noqa: E402  (sets OPENBLAS_NUM_THREADS and x64 before jax starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import reference  # noqa: E402
+import scipy.linalg as sl  # noqa: E402
+
+from rfjax import learner, oracle, rollout, rotorcraft  # noqa: E402
+from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_SETTINGS, collect_tracking, random_initial_states  # noqa: E402
+
+FOLLOWERS = 5
+ERROR_BAR = 1e-5  # core issue's bar for paper-type followers
+N_STATE = rotorcraft.N_STATE
+
+
+def rel_error(K, K_ref):
+    return np.linalg.norm(K - K_ref, axis=(-2, -1)) / np.linalg.norm(K_ref, axis=(-2, -1))
+
+
+def chunk_key(data_key, chunk):
+    return jax.random.fold_in(data_key, chunk)
+
+
+def run_chunk(params, gamma, key):
+    """Collection, learning and the stability check for one chunk of draws ``[c, 5]``."""
+    R, K0 = jnp.asarray(PAPER_R), jnp.zeros((4, N_STATE + 8))
+    data = collect_tracking(params, PAPER_Q, [gamma], key=key)
+    result = learner.learn(data, R, K0)
+    A, B, _ = rotorcraft.matrices(params)
+    margin = oracle.closed_loop_abscissa(A, B, result.K[..., 0, :, :N_STATE])
+    return result.K[..., 0, :, :], result.status[..., 0], result.iterations[..., 0], margin
+
+
+def run_all(params, gamma, data_key, chunk_draws, devices, timings=None):
+    """Every chunk, round-robin over ``devices``, one host thread each; results gathered on the host.
+
+    Only per-draw arrays come back, so memory is bounded by the chunks in flight.
+    """
+    draws = params.a1x.shape[0]
+    chunks = -(-draws // chunk_draws)
+    padded = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunks * chunk_draws - draws, 0)]), params)
+    results = [None] * chunks
+
+    def worker(first, device):
+        for c in range(first, chunks, len(devices)):
+            start = time.perf_counter()
+            part = jax.device_put(jax.tree.map(lambda x, c=c: x[c * chunk_draws : (c + 1) * chunk_draws], padded), device)
+            results[c] = [np.asarray(x) for x in jax.block_until_ready(run_chunk(part, gamma, chunk_key(data_key, c)))]
+            if timings is not None:
+                timings.append(time.perf_counter() - start)
+
+    threads = [threading.Thread(target=worker, args=(i, d)) for i, d in enumerate(devices)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return [np.concatenate(field)[:draws] for field in zip(*results)]
+
+
+def reference_inputs(params, gamma, data_key, chunk_draws, draw, follower):
+    """The model, initial states and exploration rfjax used for problem (draw, follower)."""
+    settings = TRACKING_SETTINGS
+    c, local = divmod(draw, chunk_draws)
+    k_x0, k_noise = jax.random.split(chunk_key(data_key, c))
+    X0 = np.asarray(random_initial_states(k_x0, (chunk_draws, FOLLOWERS), settings.episodes))[local, follower]
+    k_follower = jax.random.fold_in(k_noise, local * FOLLOWERS + follower)
+    signals = [
+        reference.exploration(*rollout.sinusoids(jax.random.fold_in(k_follower, e), 4, settings.noise_scale))
+        for e in range(settings.episodes)
+    ]
+    one = jax.tree.map(lambda x: x[draw, follower], params)
+    system = oracle.tracking_system(*rotorcraft.matrices(one), jnp.asarray(PAPER_Q))
+    return [np.asarray(x) for x in system[:3]], X0, signals
+
+
+def scipy_are(systems, gamma):
+    """K = -R⁻¹ Bᵀ D with D from scipy's CARE on (A - γ/2 I, B, Q̄, R), per problem, in a loop."""
+    R = np.asarray(PAPER_R)
+    out = []
+    for A, B, Q_bar in systems:
+        D = sl.solve_continuous_are(A - 0.5 * gamma * np.eye(A.shape[0]), B, Q_bar, R)
+        out.append(-np.linalg.solve(R, B.T @ D))
+    return np.array(out)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--draws", type=int, default=100, help="five-follower draws (default 100 = 500 problems)")
+    parser.add_argument("--chunk-draws", type=int, default=10, help="draws per compiled chunk (default 10 = 50 problems)")
+    parser.add_argument("--gamma", type=float, default=0.1)
+    parser.add_argument("--repeats", type=int, default=3, help="timed passes over all draws (median reported)")
+    parser.add_argument("--reference-problems", type=int, default=3, help="problems run through the NumPy/SciPy reference")
+    parser.add_argument("--devices", type=int, default=os.cpu_count(), help="CPU devices, one chunk each at a time")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    _common.use_cpu_devices(args.devices)
+    env = _common.print_environment()
+    devices = jax.devices()
+    params_key, data_key = jax.random.split(jax.random.PRNGKey(args.seed))
+    params = rotorcraft.sample(params_key, args.draws, FOLLOWERS)
+    problems = args.draws * FOLLOWERS
+    chunk_draws = min(args.chunk_draws, args.draws)
+
+    # Compile (one chunk per device, concurrently), then validate a whole pass against the oracle.
+    first_chunks = jax.tree.map(lambda x: x[: chunk_draws * len(devices)], params)
+    start = time.perf_counter()
+    run_all(first_chunks, args.gamma, data_key, chunk_draws, devices)
+    first_call = time.perf_counter() - start
+    steady = []
+    K, status, iterations, margin = run_all(params, args.gamma, data_key, chunk_draws, devices, timings=steady)
+    compile_s = first_call - float(np.median(steady))
+
+    A, B, C = rotorcraft.matrices(params)
+    gain = oracle.tracking_lqr(A, B, C, PAPER_Q, PAPER_R, args.gamma)
+    oracle_margin = np.asarray(oracle.closed_loop_abscissa(A, B, gain.K_f))
+    errors = rel_error(K, np.asarray(gain.K))
+    converged = status == learner.Status.CONVERGED
+    same_stability = (margin < 0) == (oracle_margin < 0)
+    print(
+        f"validation: max ‖K - K_oracle‖/‖K_oracle‖ = {errors.max():.2e} (bar {ERROR_BAR:g}), "
+        f"{converged.sum()}/{problems} converged, stability agrees with the oracle on {same_stability.sum()}/{problems}, "
+        f"iterations {iterations.min()}..{iterations.max()}"
+    )
+    valid = bool(errors.max() < ERROR_BAR and converged.all() and same_stability.all())
+    if not valid:
+        raise SystemExit("validation failed: not timing")
+
+    # Timed passes; then a new γ on one chunk must reuse the compiled code.
+    sizes = (rollout.collect_batch._cache_size(), learner.learn._cache_size())
+    rss_before = _common.peak_rss_mb()
+    passes = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        run_all(params, args.gamma, data_key, chunk_draws, devices)
+        passes.append(time.perf_counter() - start)
+    run_all(first_chunks, 2.0 * args.gamma, data_key, chunk_draws, devices)
+    no_recompile = sizes == (rollout.collect_batch._cache_size(), learner.learn._cache_size())
+    rfjax_s = float(np.median(passes)) / problems
+    print(f"rfjax: passes {[round(t, 2) for t in passes]} s, {rfjax_s * 1e3:.2f} ms per problem, compile {compile_s:.1f} s")
+
+    # The reference, one agent at a time.
+    ref_times, ref_errors, ref_vs_rfjax = [], [], []
+    for i in range(min(args.reference_problems, problems)):
+        draw, follower = divmod(i, FOLLOWERS)
+        (Af, Bf, Cf), X0, signals = reference_inputs(params, args.gamma, data_key, chunk_draws, draw, follower)
+        start = time.perf_counter()
+        K_ref, _, _ = reference.learn_agent(
+            Af, Bf, Cf, PAPER_Q, PAPER_R, np.zeros((4, 20)), X0, signals, args.gamma,
+            TRACKING_SETTINGS.interval, TRACKING_SETTINGS.intervals,
+        )  # fmt: skip
+        ref_times.append(time.perf_counter() - start)
+        ref_errors.append(float(rel_error(K_ref, np.asarray(gain.K[draw, follower]))))
+        ref_vs_rfjax.append(float(rel_error(K_ref, K[draw, follower])))
+    numpy_s = float(np.median(ref_times))
+    print(f"reference: {[round(t, 2) for t in ref_times]} s per problem, error vs oracle ≤ {max(ref_errors):.1e}")
+
+    # The model-based solver, per problem.
+    systems = [
+        (np.asarray(s.A), np.asarray(s.B), np.asarray(s.Q))
+        for s in (
+            oracle.tracking_system(A[d, f], B[d, f], C[d, f], jnp.asarray(PAPER_Q))
+            for d in range(args.draws)
+            for f in range(FOLLOWERS)
+        )
+    ]
+    are_passes = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        K_are = scipy_are(systems, args.gamma)
+        are_passes.append(time.perf_counter() - start)
+    are_s = float(np.median(are_passes)) / problems
+    are_errors = rel_error(K_are.reshape(K.shape), np.asarray(gain.K))
+    print(f"scipy CARE: {are_s * 1e3:.3f} ms per problem, error vs oracle ≤ {are_errors.max():.1e}")
+
+    flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval,
+                                  float(np.mean(iterations)))  # fmt: skip
+    rate = _common.matmul_rate()
+    result = {
+        "agent_problems": problems,
+        "rfjax_s_per_problem": rfjax_s,
+        "numpy_s_per_problem": numpy_s,
+        "speedup_vs_numpy": numpy_s / rfjax_s,
+        "scipy_are_s_per_problem": are_s,
+        "ratio_to_scipy_are": rfjax_s / are_s,
+        "compile_s": compile_s,
+        "peak_rss_mb": _common.peak_rss_mb(),
+        "peak_rss_mb_after_validation_pass": rss_before,
+        "gamma": args.gamma,
+        "draws": args.draws,
+        "chunk_problems": chunk_draws * FOLLOWERS,
+        "devices": len(devices),
+        "rfjax_pass_s": passes,
+        "seconds_for_1000_draws_at_this_rate": rfjax_s * 1000 * FOLLOWERS,
+        "no_recompile_across_chunks_and_gamma": bool(no_recompile),
+        "reference_problems": len(ref_times),
+        "reference_s": ref_times,
+        "max_error_rfjax_vs_oracle": float(errors.max()),
+        "max_error_reference_vs_oracle": max(ref_errors),
+        "max_error_reference_vs_rfjax": max(ref_vs_rfjax),
+        "max_error_scipy_are_vs_oracle": float(are_errors.max()),
+        "mean_iterations": float(np.mean(iterations)),
+        "flops_per_problem": flops,
+        "achieved_gflops": flops["total"] / rfjax_s / 1e9,
+        "matmul_gflops": rate,
+        "flop_limit_s_per_problem": flops["total"] / (rate * 1e9),
+        "environment": env,
+    }
+    _common.print_json(result)
+    return result
+
+
+if __name__ == "__main__":
+    main()
