@@ -1,9 +1,8 @@
 """What every benchmark here shares: the environment it ran in, repeat-and-median timing,
 peak memory, the machine's measured matmul rate and the FLOP model of one problem.
 
-Import this module before numpy or jax: it sets ``OPENBLAS_NUM_THREADS=1`` unless the
-caller chose a value (DESIGN §6: LAPACK runs through OpenBLAS, whose threads fight XLA's
-for the two cores; one thread is faster here, and far faster when the machine is shared).
+Import this module before numpy or jax: it makes the thread settings of the command line
+(``rfjax._host``: one BLAS thread, a larger XLA pool) unless the caller chose values.
 """
 
 from __future__ import annotations
@@ -15,7 +14,9 @@ import platform
 import resource
 import time
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+from rfjax._host import configure_threads  # noqa: E402
+
+configure_threads()
 
 import jax  # noqa: E402
 
@@ -45,6 +46,7 @@ def environment() -> dict:
         "jax": jax.__version__,
         "devices": [str(d) for d in jax.devices()],
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "PJRT_NPROC": os.environ.get("PJRT_NPROC"),
         "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
         "load_average_1min": os.getloadavg()[0],
     }

@@ -3,7 +3,8 @@
 Side by side, in one run, on the same problems and data settings (TRACKING_SETTINGS):
 
 1. rfjax: data collection, learning and the stability check of A + B K_f, for the whole
-   batch, in fixed-size chunks of draws (the last one padded, so nothing recompiles);
+   batch, in fixed-size chunks of draws (the last one padded, so nothing recompiles),
+   spread over ``--devices`` CPU devices (default one per core), one host thread each;
 2. the reference a user would otherwise write (bench/reference.py: solve_ivp with
    Kronecker accumulators per interval, numpy.linalg.lstsq per iteration), one agent at a
    time, on the first few problems, from the same initial states and exploration;
@@ -105,6 +106,17 @@ def reference_inputs(params, gamma, data_key, chunk_draws, draw, follower):
     return [np.asarray(x) for x in system[:3]], X0, signals
 
 
+def oracle_gains(params, gamma, chunk_draws):
+    """The oracle's gains K [draws, 5, 4, 20] and closed-loop margins, chunk by chunk (memory bounded)."""
+    gains, margins = [], []
+    for start in range(0, params.a1x.shape[0], chunk_draws):
+        A, B, C = rotorcraft.matrices(jax.tree.map(lambda x, s=start: x[s : s + chunk_draws], params))
+        gain = oracle.tracking_lqr(A, B, C, PAPER_Q, PAPER_R, gamma)
+        gains.append(np.asarray(gain.K))
+        margins.append(np.asarray(oracle.closed_loop_abscissa(A, B, gain.K_f)))
+    return np.concatenate(gains), np.concatenate(margins)
+
+
 def scipy_are(systems, gamma):
     """K = -R⁻¹ Bᵀ D with D from scipy's CARE on (A - γ/2 I, B, Q̄, R), per problem, in a loop."""
     R = np.asarray(PAPER_R)
@@ -143,10 +155,8 @@ def main(argv=None):
     K, status, iterations, margin = run_all(params, args.gamma, data_key, chunk_draws, devices, timings=steady)
     compile_s = first_call - float(np.median(steady))
 
-    A, B, C = rotorcraft.matrices(params)
-    gain = oracle.tracking_lqr(A, B, C, PAPER_Q, PAPER_R, args.gamma)
-    oracle_margin = np.asarray(oracle.closed_loop_abscissa(A, B, gain.K_f))
-    errors = rel_error(K, np.asarray(gain.K))
+    K_oracle, oracle_margin = oracle_gains(params, args.gamma, chunk_draws)
+    errors = rel_error(K, K_oracle)
     converged = status == learner.Status.CONVERGED
     same_stability = (margin < 0) == (oracle_margin < 0)
     print(
@@ -161,11 +171,12 @@ def main(argv=None):
     # Timed passes; then a new γ on one chunk must reuse the compiled code.
     sizes = (rollout.collect_batch._cache_size(), learner.learn._cache_size())
     rss_before = _common.peak_rss_mb()
-    passes = []
+    passes, loads = [], []
     for _ in range(args.repeats):
         start = time.perf_counter()
         run_all(params, args.gamma, data_key, chunk_draws, devices)
         passes.append(time.perf_counter() - start)
+        loads.append(os.getloadavg()[0])
     run_all(first_chunks, 2.0 * args.gamma, data_key, chunk_draws, devices)
     no_recompile = sizes == (rollout.collect_batch._cache_size(), learner.learn._cache_size())
     rfjax_s = float(np.median(passes)) / problems
@@ -182,27 +193,21 @@ def main(argv=None):
             TRACKING_SETTINGS.interval, TRACKING_SETTINGS.intervals,
         )  # fmt: skip
         ref_times.append(time.perf_counter() - start)
-        ref_errors.append(float(rel_error(K_ref, np.asarray(gain.K[draw, follower]))))
+        ref_errors.append(float(rel_error(K_ref, K_oracle[draw, follower])))
         ref_vs_rfjax.append(float(rel_error(K_ref, K[draw, follower])))
     numpy_s = float(np.median(ref_times))
     print(f"reference: {[round(t, 2) for t in ref_times]} s per problem, error vs oracle ≤ {max(ref_errors):.1e}")
 
     # The model-based solver, per problem.
-    systems = [
-        (np.asarray(s.A), np.asarray(s.B), np.asarray(s.Q))
-        for s in (
-            oracle.tracking_system(A[d, f], B[d, f], C[d, f], jnp.asarray(PAPER_Q))
-            for d in range(args.draws)
-            for f in range(FOLLOWERS)
-        )
-    ]
+    system = oracle.tracking_system(*rotorcraft.matrices(params), jnp.asarray(PAPER_Q))
+    systems = list(zip(*(np.asarray(x).reshape((problems,) + x.shape[2:]) for x in (system.A, system.B, system.Q))))
     are_passes = []
     for _ in range(args.repeats):
         start = time.perf_counter()
         K_are = scipy_are(systems, args.gamma)
         are_passes.append(time.perf_counter() - start)
     are_s = float(np.median(are_passes)) / problems
-    are_errors = rel_error(K_are.reshape(K.shape), np.asarray(gain.K))
+    are_errors = rel_error(K_are.reshape(K.shape), K_oracle)
     print(f"scipy CARE: {are_s * 1e3:.3f} ms per problem, error vs oracle ≤ {are_errors.max():.1e}")
 
     flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval,
@@ -223,6 +228,7 @@ def main(argv=None):
         "chunk_problems": chunk_draws * FOLLOWERS,
         "devices": len(devices),
         "rfjax_pass_s": passes,
+        "load_average_after_each_pass": loads,
         "seconds_for_1000_draws_at_this_rate": rfjax_s * 1000 * FOLLOWERS,
         "no_recompile_across_chunks_and_gamma": bool(no_recompile),
         "reference_problems": len(ref_times),

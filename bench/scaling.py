@@ -23,6 +23,7 @@ import argparse
 import math
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -132,6 +133,31 @@ def dimension_point(n, count, gamma, repeats, rate):
     }
 
 
+def kernel_rates(repeats):
+    """GFLOP/s of the kernels that bound one tracking problem, each as rfjax runs it (one problem at a time)."""
+    key = jax.random.PRNGKey(0)
+
+    def rate(flops, fn, *args):
+        median, *_ = _common.timed(jax.jit(fn), *args, repeats=repeats)
+        return {"ms": median * 1e3 / 16, "gflops": 16 * flops / median / 1e9}
+
+    def qr_flops(r, c):
+        k = min(r, c)
+        return 4 * r * c * k - 2 * (r + c) * k * k + 4 * k**3 / 3
+
+    one_at_a_time = partial(jax.lax.map, lambda z: jnp.linalg.qr(z, mode="r"))
+    data = jax.random.normal(key, (16, 390, 501))
+    reduced = jax.random.normal(key, (16, 180, 81))
+    stages = jax.random.normal(key, (16, 30, 80, 20))
+    return {
+        "data_qr_390x501": rate(qr_flops(390, 501), one_at_a_time, data),
+        "reduced_qr_180x81": rate(qr_flops(180, 81), one_at_a_time, reduced),
+        "episode_gram_30x(20x80x20)": rate(
+            2 * 30 * 80 * 20 * 20, partial(jax.lax.map, lambda s: jnp.einsum("eki,ekj->eij", s, s)), stages
+        ),
+    }
+
+
 def ints(text):
     return [int(x) for x in text.split(",")]
 
@@ -149,7 +175,10 @@ def main(argv=None):
     env = _common.print_environment()
     rate = _common.matmul_rate()
     print(f"float64 matmul rate: {rate:.1f} GFLOP/s")
-    out = {"environment": env, "matmul_gflops": rate, "batch": {}, "gammas": {}, "dimension": {}}
+    kernels = kernel_rates(args.repeats)
+    for name, k in kernels.items():
+        print(f"  {name}: {k['ms']:.3f} ms, {k['gflops']:.1f} GFLOP/s")
+    out = {"environment": env, "matmul_gflops": rate, "kernels": kernels, "batch": {}, "gammas": {}, "dimension": {}}
     tracking_flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval, 21)
 
     print("\nper-problem time against batch size (tracking problem, γ = 0.1)")

@@ -38,7 +38,6 @@ from rfjax.cli import UsageError
 from rfjax.rotorcraft import CONFIG_NAMES
 
 DEFAULTS = sweep.SweepConfig()
-DEFAULT_GAMMAS = "logspace:1:32:8"
 DEFAULT_CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rfjax", "jax")
 
 
@@ -71,7 +70,7 @@ def _text(flag: str, value) -> str:
 OPTIONS = [
     Option("draws", int, DEFAULTS.draws, "number of random formations", positive_int),
     Option("followers", int, DEFAULTS.followers, "followers per formation", positive_int),
-    Option("gammas", str, DEFAULT_GAMMAS, "discount factors: a list 0.5,1,2 or logspace:START:STOP:COUNT", gamma_list),
+    Option("gammas", str, sweep.DEFAULT_GAMMAS, "discount factors: a list 0.5,1,2 or logspace:START:STOP:COUNT", gamma_list),
     Option("seed", int, DEFAULTS.seed, "random seed of the draws and the exploration", nonnegative_int),
     Option("chunk", int, 32, "draws per chunk file (a checkpoint; does not change results)", positive_int),
     Option("out", str, "runs/gamma-study", "output directory", _text),
@@ -124,17 +123,21 @@ def run(args: argparse.Namespace) -> int:
     plan = _guard(lambda: sweep.prepare(out, config, resume=values["resume"], shard=shard))
     _start_jax(values["cpu_devices"], values["compile_cache"])
     t0 = time.perf_counter()
-    watchdog = Watchdog(values["stall_timeout"], restart_resuming)
+    watchdog = Watchdog(values["stall_timeout"], restart_resuming if args.own_process else warn_stalled)
     timings = sweep.run(plan, chunk=values["chunk"], progress=not values["quiet"], heartbeat=watchdog.beat)
     watchdog.stop()
+    if timings["draws_computed"]:
+        timings |= {
+            "wall_seconds": time.perf_counter() - t0,
+            "peak_rss_mb": sweep.peak_rss_mb(),
+            "draws_per_second": timings["draws_computed"] / timings["compute_seconds"],
+        }
+        sweep.record_session(out, timings)
     if shard[1] > 1:
         print(f"slice {shard[0]}/{shard[1]} (draws {plan.draws.start}..{plan.draws.stop - 1}) done in {out}; "
               "gather the slices with: rfjax sweep --merge DIR1,DIR2,... --out DIR")  # fmt: skip
         return 0
-    timings |= {"wall_seconds": time.perf_counter() - t0, "peak_rss_mb": sweep.peak_rss_mb()}
-    if timings["draws_computed"]:
-        timings["draws_per_second_this_run"] = timings["draws_computed"] / timings["compute_seconds"]
-    summary = sweep.finish([out], out, timings=timings, extra_files=plot_all)
+    summary = sweep.finish([out], out, extra_files=plot_all)
     _report(summary, out)
     return 0
 
@@ -180,6 +183,12 @@ def restart_resuming(limit: float) -> None:
     os.execv(sys.executable, [sys.executable, *argv[1:]])
 
 
+def warn_stalled(limit: float) -> None:
+    """In a process that is not the rfjax program's own: say so, and leave the process alone."""
+    print(f"\nrfjax sweep: no chunk finished in {limit:.0f} s; if the XLA CPU runtime is stuck (see "
+          "rfjax._host), stop this process and rerun with --resume", file=sys.stderr, flush=True)  # fmt: skip
+
+
 def _guard(action):
     try:
         return action()
@@ -188,16 +197,10 @@ def _guard(action):
 
 
 def _start_jax(cpu_devices: int, cache: str) -> None:
-    """Settings that must precede the JAX backend and scipy's OpenBLAS (both start at the first compile).
+    """The compilation cache and the device count, both before the first compile.
 
-    OPENBLAS_NUM_THREADS=1: the LAPACK that XLA calls is scipy's OpenBLAS, whose own
-    threads fight XLA's for the cores (35x slower sweeps on 2 cores). PJRT_NPROC: jaxlib's
-    batched LAPACK kernels block an XLA pool thread while they wait for work they queued
-    on that same pool; with one pool thread per core, two such kernels at once (two
-    devices, or two independent thunks) deadlock. A few spare threads prevent it.
+    The host's thread counts (``rfjax._host``) are set by the command line already.
     """
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    os.environ.setdefault("PJRT_NPROC", str(max(8, os.cpu_count() or 1)))
     import jax
 
     if cache:
@@ -214,8 +217,7 @@ def _start_jax(cpu_devices: int, cache: str) -> None:
 
 def _report(summary: dict, out: Path) -> None:
     stab, gc = summary["stability"], summary["gamma_critical"]
-    t = summary["timings"]
-    rate = t.get("draws_per_second_this_run", t.get("draws_per_second"))
+    rate, rss = summary["timings"]["draws_per_second"], summary["timings"]["peak_rss_mb"]
     print(
         f"{summary['draws']} draws, {summary['rows']} rows -> {out / sweep.RESULTS}\n"
         f"  γ* (eq. 20): max {summary['gamma_bound']['max']:.3g};  γ_c finite for {gc['followers_finite']} "
@@ -223,7 +225,7 @@ def _report(summary: dict, out: Path) -> None:
         f"  learned gain unstable: {stab['learned_unstable_below_critical']} of {stab['rows_below_critical']} rows "
         f"below γ_c, {stab['learned_unstable_above_critical']} of {stab['rows_above_critical']} above; "
         f"status {summary['status_counts']}\n"
-        f"  {rate:.3g} draws/s"
+        f"  {rate:.3g} draws/s, peak RSS {rss if rss is None else round(rss)} MB"
     )
 
 
@@ -267,6 +269,8 @@ def _stable_vs_ratio(plt, cols, gammas, manifest):
     n_inf = int((~np.isfinite(cols["gamma_critical"][:: len(gammas)])).sum())
     ax.set(xlabel="γ / γ_c", ylabel="fraction with A + B K_f Hurwitz",
            title=f"stability against γ/γ_c ({n_inf} followers with γ_c = ∞ left out)")  # fmt: skip
+    ax.text(0.02, 0.05, "far above γ_c the discounted gain fades towards 0\nand the (weakly) stable open loop is left",
+            transform=ax.transAxes, fontsize=7)  # fmt: skip
     ax.legend()
     return fig
 
@@ -317,20 +321,27 @@ def _critical_vs_params(plt, cols, gammas, manifest):
     gc = cols["gamma_critical"][take]
     finite = np.isfinite(gc)
     config = cols["config"][take]
-    bandwidth = np.sqrt(np.minimum(-cols["a1x"][take], -cols["a1y"][take]))
-    damping = np.where(-cols["a1x"][take] < -cols["a1y"][take], -cols["a2x"][take], -cols["a2y"][take]) / (2 * bandwidth)
-    panels = (
-        (bandwidth, "slower attitude loop: natural frequency √(-a1) [rad/s]"),
-        (damping, "its damping ratio -a2 / (2 √(-a1))"),
-        (-cols["a2z"][take], "height damping -a2z [1/s]"),
-    )
-    fig, axes = plt.subplots(1, len(panels), figsize=(13, 4), sharey=True)
-    for ax, (x, label) in zip(axes, panels):
-        for name in CONFIG_NAMES:
-            sel = finite & (config == name)
-            ax.scatter(x[sel], gc[sel], s=5, alpha=0.5, label=name)
-        ax.set_xlabel(label)
-    axes[0].set_ylabel("critical discount γ_c (finite ones)")
+    a1x, a1y = -cols["a1x"][take], -cols["a1y"][take]
+    omega = np.sqrt(np.minimum(a1x, a1y))  # natural frequency of the slower attitude loop
+    damping = np.where(a1x < a1y, -cols["a2x"][take], -cols["a2y"][take]) / (2 * omega)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for name in CONFIG_NAMES:
+        sel = finite & (config == name)
+        axes[0].scatter(omega[sel], gc[sel], s=5, alpha=0.5, label=name)
+        axes[2].scatter(damping[sel], gc[sel], s=5, alpha=0.5, label=name)
+    if finite.sum() > 1:
+        slope, offset = np.polyfit(np.log(omega[finite]), np.log(gc[finite]), 1)
+        line = np.geomspace(omega[finite].min(), omega[finite].max(), 20)
+        axes[0].plot(line, np.exp(offset) * line**slope, "k--", lw=1, label=f"γ_c = {np.exp(offset):.2f} ω^{slope:.2f}")
+    axes[0].set(xscale="log", yscale="log", xlabel="slower attitude loop: ω = √(-a1) [rad/s]",
+                ylabel="critical discount γ_c (finite ones)")  # fmt: skip
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"what drives γ_c ({(~finite).sum()} of {gc.size} followers with γ_c = ∞ not shown)")
+    edges = np.linspace(omega.min(), omega.max(), 16)
+    index = np.clip(np.digitize(omega, edges) - 1, 0, edges.size - 2)
+    share = [finite[index == b].mean() if (index == b).any() else np.nan for b in range(edges.size - 1)]
+    axes[1].plot(0.5 * (edges[:-1] + edges[1:]), share, marker="o")
+    axes[1].set(xlabel="ω = √(-a1) of the slower attitude loop [rad/s]",
+                ylabel=f"fraction with finite γ_c (≤ {manifest['config']['gamma_max']:g})")  # fmt: skip
+    axes[2].set(xlabel="its damping ratio -a2 / (2ω)")
+    fig.suptitle(f"what drives γ_c: the attitude bandwidth ({(~finite).sum()} of {gc.size} followers have γ_c = ∞)")
     return fig

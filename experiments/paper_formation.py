@@ -28,13 +28,12 @@ Steps:
   5. Figures, DIR/summary.json and DIR/flight.npz (trajectories of every controller).
 
 Everything goes to a staging directory first and is moved into DIR only when the run
-succeeds: a failed run leaves an existing DIR untouched. BLAS runs single-threaded
-(OPENBLAS_NUM_THREADS=1 unless set): threaded, the SVDs are far slower on 2 cores.
+succeeds: a failed run leaves an existing DIR untouched. The command line sets the host's
+thread counts first (``rfjax._host``: one BLAS thread, a larger XLA pool).
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -164,10 +163,6 @@ class Progress:
 
 def run(args) -> int:
     values = resolve(args, OPTIONS)
-    # One BLAS thread unless the caller chose otherwise. jaxlib's LAPACK kernels call
-    # scipy's OpenBLAS, which reads this when it loads, at the first LAPACK call; threaded,
-    # the one-flight SVDs ran 10-20x slower on a busy 2-core CPU (DESIGN §6).
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     progress = Progress(total=6)
     from . import paper_figures  # matplotlib: imported only when the command runs, not for --help
 

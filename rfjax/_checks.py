@@ -45,9 +45,7 @@ def batch_shape(**shapes: tuple[int, ...]) -> tuple[int, ...]:
         return np.broadcast_shapes(*shapes.values())
     except ValueError:
         listing = ", ".join(f"{k} {v}" for k, v in shapes.items())
-        raise ValueError(
-            f"batch axes do not broadcast: {listing}; give them equal or broadcastable leading axes"
-        ) from None
+        raise ValueError(f"batch axes do not broadcast: {listing}; give them equal or broadcastable leading axes") from None
 
 
 def positive_number(name: str, value, allow_none: bool = True):

@@ -38,8 +38,13 @@ def add_options(parser: argparse.ArgumentParser, options: list[Option]) -> None:
         if opt.kind is bool:
             parser.add_argument(opt.flag, action="store_true", default=None, help=opt.help)
         else:
-            parser.add_argument(opt.flag, type=str, default=None, metavar=opt.name.upper(),
-                                help=f"{opt.help} (default: {_show(opt.default)})")
+            parser.add_argument(
+                opt.flag,
+                type=str,
+                default=None,
+                metavar=opt.name.upper(),
+                help=f"{opt.help} (default: {_show(opt.default)})",
+            )
 
 
 def resolve(args: argparse.Namespace, options: list[Option]) -> dict[str, Any]:

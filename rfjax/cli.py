@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from ._host import configure_threads
+
 COMMANDS = {
     "paper": ("experiments.paper_formation", "the paper's formation experiment: learn, fly, plot, summarise"),
     "sweep": ("experiments.gamma_study", "Monte Carlo study of the discount bound over random formations"),
@@ -38,8 +40,14 @@ def _parser(argv: list[str]) -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    """Run a command. ``argv=None`` (the ``rfjax`` program) reads ``sys.argv`` and lets the
+    command act on its own process (``rfjax sweep`` restarts itself when stalled); with an
+    explicit ``argv`` (a call from Python) a command never replaces or ends the caller."""
+    own_process = argv is None
+    argv = sys.argv[1:] if own_process else list(argv)
     args = _parser(argv).parse_args(argv)
+    args.own_process = own_process
+    configure_threads()
     import jax
 
     jax.config.update("jax_enable_x64", True)

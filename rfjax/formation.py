@@ -75,9 +75,7 @@ def make_graph(W, g) -> Graph:
             raise ValueError(f"graph {name}: weights must be >= 0, got a negative entry {value.min()}")
     loops = np.flatnonzero(np.diag(W) != 0)
     if loops.size:
-        raise ValueError(
-            f"graph W: self loop at follower {int(loops[0])} (W[i, i] must be 0; the paper's 'W = I' is one)"
-        )
+        raise ValueError(f"graph W: self loop at follower {int(loops[0])} (W[i, i] must be 0; the paper's 'W = I' is one)")
     unreachable = _unreachable_from_leader(W, g)
     if unreachable:
         raise ValueError(

@@ -27,8 +27,7 @@ _SIGN_MAX_ITERS = 100
 def _require_x64():
     if not jax.config.jax_enable_x64:
         raise RuntimeError(
-            "rfjax needs float64: call jax.config.update('jax_enable_x64', True) "
-            "(or set JAX_ENABLE_X64=1) before using it"
+            "rfjax needs float64: call jax.config.update('jax_enable_x64', True) (or set JAX_ENABLE_X64=1) before using it"
         )
 
 

@@ -7,19 +7,19 @@ gain of the discounted ARE, the closed-loop stability of A + B K_f for both, the
 critical discount γ_c, the printed bound γ* (eq. 20), the steady-state bias, the gain
 error, the iterations and the status.
 
-Reproducibility. Draw ``d`` depends only on the seed and ``d``::
-
-    params_key, data_key = jax.random.split(jax.random.PRNGKey(seed))
-    params, config = rotorcraft.sample_draws(params_key, [d], followers)
-    learn_tracking(params[0], gammas, key=jax.random.fold_in(data_key, d), ...)
-
-so the results of a draw are the same whichever chunk, slice, host or device count
-computes it (each draw is one iteration of a ``lax.map``, never part of a vmapped batch).
+Reproducibility. Draw ``d`` depends only on the seed and ``d``: with
+``params_key, data_key = sweep_keys(seed)``, its followers are
+``rotorcraft.sample_draws(params_key, [d], followers)`` and its data those of
+``learn_tracking(<those followers>, gammas, key=jax.random.fold_in(data_key, d))``
+(equal to the last bit up to rounding: a batch of other size compiles differently).
+Every draw goes through the same compiled step, one draw per device per call, so its
+results are bit-identical whichever chunk size, resume, slice or device count computes it.
 
 Files. A sweep directory holds ``manifest.json`` (the configuration and its
 fingerprint), ``chunks/`` (one ``.npz`` per finished chunk, written to a temporary name
-and renamed, so a kill at any moment leaves only whole chunks) and, once every draw is
-done, ``results.csv`` (one row per draw, follower and γ) and ``summary.json``.
+and renamed, so a kill at any moment leaves only whole chunks), ``sessions.json`` (the
+timings of each run or resume) and, once every draw is done, ``results.csv`` (one row
+per draw, follower and γ) and ``summary.json``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,6 @@ import os
 import resource
 import sys
 import time
-from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -45,6 +44,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from . import oracle
+from ._options import parse_gammas
 from ._output import staged_directory, write_json_atomic
 from .learner import DEFAULT_MAX_ITERS, DEFAULT_TOL, STATUS_NAMES, learn
 from .oracle import _require_x64
@@ -57,10 +57,12 @@ from .tracking import TRACKING_SETTINGS, random_initial_states
 # velocity (10, 10, 4) m/s and yaw rate 0 do. bias = ‖E ς‖₂ in metres.
 BIAS_LEADER_STATE = np.array([0.0, 0.0, 0.0, 0.0, 10.0, 10.0, 4.0, 0.0])
 
+DEFAULT_GAMMAS = "logspace:1:32:8"  # straddles γ_c of the slow-attitude followers (4.5 to 16)
+
 # Bins of γ/γ_c for the stability fractions of summary.json.
 RATIO_BINS = (0.0, 0.25, 0.5, 0.75, 0.9, 0.95, 1.0, 1.05, 1.1, 1.25, 1.5, 2.0, 3.0, math.inf)
 
-MANIFEST, CHUNKS, RESULTS, SUMMARY = "manifest.json", "chunks", "results.csv", "summary.json"
+MANIFEST, CHUNKS, RESULTS, SUMMARY, SESSIONS = "manifest.json", "chunks", "results.csv", "summary.json", "sessions.json"
 MANIFEST_VERSION = 1
 
 
@@ -84,7 +86,7 @@ class SweepConfig:
 
     draws: int = 2000
     followers: int = 5
-    gammas: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0)
+    gammas: tuple[float, ...] = tuple(parse_gammas(DEFAULT_GAMMAS))
     seed: int = 0
     q_weight: float = 100.0  # Q = q_weight · I4 (the paper's 100 I)
     r_weight: float = 1.0  # R = r_weight · I4 (the paper's I)
@@ -206,7 +208,7 @@ def step_function(shape: Shape, devices: tuple):
     (DESIGN §6). Returns ``(f, mesh)``.
     """
     mesh = Mesh(np.asarray(devices), ("draws",))
-    one = partial(evaluate_draw, shape=shape)
+    one = functools.partial(evaluate_draw, shape=shape)
 
     def local(draws, *shared):
         return jax.lax.map(lambda d: one(d, *shared), draws)
@@ -620,23 +622,34 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def finish(dirs, out, *, timings: dict | None = None, extra_files=None) -> dict:
+def record_session(out, timings: dict) -> None:
+    """Append one session's timings (a run or a resume) to ``out``/sessions.json."""
+    path = Path(out) / SESSIONS
+    sessions = json.loads(path.read_text()) if path.exists() else []
+    write_json_atomic(path, sessions + [timings])
+
+
+def finish(dirs, out, *, extra_files=None) -> dict:
     """Gather the chunks of ``dirs`` into ``out``/results.csv and summary.json; return the summary.
 
     ``extra_files(stage, manifest, cols, summary)`` may write more files (plots) into the
-    staging directory; everything lands in ``out`` together, or not at all.
+    staging directory; everything lands in ``out`` together, or not at all. The timings
+    are those of the chunks (compute time of every draw) and of every recorded session.
     """
+    dirs = [dirs] if isinstance(dirs, (str, os.PathLike)) else list(dirs)
     manifest, results = load(dirs)
     config = manifest["config"]
     cols = rows(results, config["gammas"])
     summary = summarise(manifest, cols, results)
     compute = float(results["seconds"].sum())
+    sessions = [s for d in dirs if (Path(d) / SESSIONS).exists() for s in json.loads((Path(d) / SESSIONS).read_text())]
     summary["timings"] = {
         "compute_seconds_all_draws": compute,
         "draws_per_second": results["draw"].size / compute if compute > 0 else None,
-        **(timings or {}),
+        "peak_rss_mb": max((s.get("peak_rss_mb", 0.0) for s in sessions), default=None),
+        "sessions": sessions,
     }
-    summary["sources"] = [str(d) for d in ([dirs] if isinstance(dirs, (str, os.PathLike)) else dirs)]
+    summary["sources"] = [str(d) for d in dirs]
     with staged_directory(out) as stage:
         write_csv(stage / RESULTS, cols)
         if extra_files is not None:

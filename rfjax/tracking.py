@@ -36,9 +36,7 @@ def random_initial_states(key, batch: tuple[int, ...], episodes: int, state_scal
     return scale * jax.random.normal(key, batch + (episodes, N_STATE + N_REF), jnp.float64)
 
 
-def collect_tracking(
-    params: RotorcraftParams, Q, gammas, *, key, settings=TRACKING_SETTINGS, K0=None, initial_states=None
-):
+def collect_tracking(params: RotorcraftParams, Q, gammas, *, key, settings=TRACKING_SETTINGS, K0=None, initial_states=None):
     """Simulate every follower of ``params`` (batch ``[...]``) and record eq. (28)'s data.
 
     ``Q [4, 4]`` weighs the output error, ``gammas [G]`` are the discount factors that

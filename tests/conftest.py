@@ -1,12 +1,13 @@
 """Tests run in float64, as rfjax requires; switched on here, never inside the library.
 
-OpenBLAS's own threads fight XLA's on a small CPU (LAPACK calls became 10-20x slower on
-2 cores): one BLAS thread, set before anything loads it, unless the caller chose.
+The host's thread settings of the command line (``rfjax._host``: one BLAS thread, a
+larger XLA pool), made before any test starts JAX or loads LAPACK: with XLA's default
+pool two batched LAPACK kernels can deadlock, and threaded BLAS is 10-20x slower here.
 """
 
-import os
+from rfjax._host import configure_threads
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+configure_threads()
 
 import jax  # noqa: E402
 

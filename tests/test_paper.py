@@ -1,7 +1,6 @@
 """The paper's formation experiment end to end, on a short horizon (one run shared by the tests)."""
 
 import json
-import os
 import struct
 
 import numpy as np
@@ -9,10 +8,6 @@ import pytest
 
 import experiments.paper_formation as paper
 from rfjax import cli
-
-# As `rfjax paper` does: one BLAS thread, set at collection time, before any test's first
-# LAPACK call loads scipy's OpenBLAS (threaded, the one-flight SVDs are 10-20x slower here).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # Short but complete: 12 s of formation flight (settled after about 6 s), the full 60 s
 # learning flight (its rank needs it), no comparison discounts.

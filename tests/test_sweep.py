@@ -19,11 +19,6 @@ import sys
 import time
 from pathlib import Path
 
-# What `rfjax sweep` sets before JAX starts (see experiments.gamma_study._start_jax), for the
-# sweeps run in this process: effective only if no earlier test started the backend.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("PJRT_NPROC", "8")
-
 import jax
 import numpy as np
 import pytest
@@ -103,7 +98,8 @@ def test_columns_and_summary(reference):
     summary = json.loads((reference / sweep.SUMMARY).read_text())
     assert summary["rows"] == 12 and summary["draws"] == 3 and summary["followers"] == 6
     assert sum(summary["status_counts"].values()) == 12
-    assert summary["timings"]["draws_per_second"] > 0 and summary["timings"]["peak_rss_mb"] > 0
+    timings = summary["timings"]
+    assert timings["draws_per_second"] > 0 and timings["peak_rss_mb"] > 0 and len(timings["sessions"]) == 1
     for name in ("stable_vs_ratio", "bound_vs_critical", "bias_vs_gamma", "gain_error", "critical_vs_params"):
         assert (reference / f"{name}.png").stat().st_size > 1000
 
@@ -220,13 +216,12 @@ def test_resume_after_sigkill(reference, tmp_path, cache):
     assert not list((out / sweep.CHUNKS).glob(".tmp-*"))
 
 
-@pytest.mark.skip(reason="with 2 forced host devices the sweep hangs on jax 0.10.2 CPU: not yet resolved")
 def test_two_devices_match_one(reference, tmp_path, cache):
     out = tmp_path / "two"
     env = {"XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()}
     done = run_cli(*SMALL, "--chunk", 2, "--out", out, "--compile-cache", cache, env=env)
     assert done.returncode == 0, done.stderr
-    assert json.loads((out / sweep.SUMMARY).read_text())["timings"]["devices"] == 2
+    assert json.loads((out / sweep.SUMMARY).read_text())["timings"]["sessions"][0]["devices"] == 2
     assert (out / sweep.RESULTS).read_bytes() == (reference / sweep.RESULTS).read_bytes()
 
 
