@@ -5,7 +5,8 @@ rotorcrafts with unknown dynamics using reinforcement learning": each follower l
 discounted optimal tracking gain by off-policy policy iteration on its own data.
 
 rfjax computes in float64: enable it before use with
-``jax.config.update("jax_enable_x64", True)``.
+``jax.config.update("jax_enable_x64", True)``. On CPU, call ``rfjax.configure_threads()``
+before the first computation too (one BLAS thread, a larger XLA pool: see ``rfjax._host``).
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -17,6 +18,7 @@ from . import oracle as oracle
 from . import rollout as rollout
 from . import rotorcraft as rotorcraft
 from . import tracking as tracking
+from ._host import configure_threads as configure_threads
 from .formation import Graph as Graph
 from .formation import make_graph as make_graph
 from .learner import LearnResult as LearnResult

@@ -278,3 +278,26 @@ def test_watchdog_fires_only_on_a_stall():
     assert fired == []
     time.sleep(0.6)
     assert fired == [0.3]
+
+
+def test_called_from_python_a_stall_only_warns(reference, monkeypatch, cache, capsys):
+    """In a caller's process (here pytest's) a stalled sweep must not exec or exit: it warns."""
+    import experiments.gamma_study as study
+
+    actions = []
+
+    class RecordingWatchdog:
+        def __init__(self, timeout, action):
+            actions.append(action)
+
+        def beat(self, seconds):
+            pass
+
+        def stop(self):
+            pass
+
+    monkeypatch.setattr(study, "Watchdog", RecordingWatchdog)
+    assert main(monkeypatch, *SMALL, "--chunk", 2, "--out", reference, "--resume", "--compile-cache", cache) == 0
+    assert actions == [study.warn_stalled]
+    study.warn_stalled(12.0)
+    assert "no chunk finished in 12 s" in capsys.readouterr().err
