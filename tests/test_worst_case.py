@@ -183,3 +183,33 @@ def test_missing_out_and_bad_config_exit_2(tmp_path, monkeypatch, capsys):
     target.write_text("")
     assert cli.main(["worst-case", "--out", str(target)]) == 2
     assert "exists and is not a directory" in capsys.readouterr().err
+
+
+def test_command_end_to_end_against_scipy(tmp_path, monkeypatch):
+    """`rfjax worst-case` on a small search: its files, a worst case inside the box, and its γ_c
+    confirmed by scipy's CARE on either side (Hurwitz just below, not just above)."""
+    import json
+
+    import scipy.linalg as sla
+
+    monkeypatch.setattr(cli, "COMMANDS", {"worst-case": cli.COMMANDS["worst-case"]})
+    out = tmp_path / "wc"
+    flags = ["--box", "helicopter", "--starts", str(CHUNK), "--steps", "20", "--monte-carlo-draws", "50"]
+    assert cli.main(["worst-case", "--out", str(out), *flags]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for name in ("convergence.png", "worst_case_params.png"):
+        assert (out / name).stat().st_size > 1000
+    best, low, high = (
+        np.array([summary[key][name] for name in rotorcraft.PARAM_NAMES]) for key in ("best_params", "box_low", "box_high")
+    )
+    assert np.all(best >= low - 1e-9) and np.all(best <= high + 1e-9)
+    gamma_c = summary["gamma_critical"]
+    assert np.isfinite(gamma_c) and gamma_c <= summary["monte_carlo_min_gamma_critical"] * (1 + 1e-9)
+
+    A, B, C = (np.asarray(x) for x in rotorcraft.matrices(rotorcraft.RotorcraftParams.from_array(best)))
+
+    def abscissa(gamma):
+        P = sla.solve_continuous_are(A - 0.5 * gamma * np.eye(12), B, C.T @ Q_PAPER @ C, R_PAPER)
+        return np.linalg.eigvals(A - B @ np.linalg.solve(R_PAPER, B.T @ P)).real.max()
+
+    assert abscissa(0.999 * gamma_c) < 0 < abscissa(1.001 * gamma_c)
