@@ -11,7 +11,6 @@ import datetime
 import json
 import os
 import platform
-import resource
 import time
 
 from rfjax._host import configure_threads  # noqa: E402
@@ -24,6 +23,8 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+from rfjax.sweep import peak_rss_mb  # noqa: E402, F401  (re-exported for the scripts)
 
 
 def use_cpu_devices(count: int) -> None:
@@ -76,10 +77,6 @@ def timed(fn, *args, repeats: int):
         out = jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - start)
     return float(np.median(times)), times, first, out
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def matmul_rate(size: int = 1024, repeats: int = 5) -> float:

@@ -46,10 +46,6 @@ ERROR_BAR = 1e-5  # core issue's bar for paper-type followers
 N_STATE = rotorcraft.N_STATE
 
 
-def rel_error(K, K_ref):
-    return np.linalg.norm(K - K_ref, axis=(-2, -1)) / np.linalg.norm(K_ref, axis=(-2, -1))
-
-
 def chunk_key(data_key, chunk):
     return jax.random.fold_in(data_key, chunk)
 
@@ -156,7 +152,7 @@ def main(argv=None):
     compile_s = first_call - float(np.median(steady))
 
     K_oracle, oracle_margin = oracle_gains(params, args.gamma, chunk_draws)
-    errors = rel_error(K, K_oracle)
+    errors = oracle.gain_error(K, K_oracle)
     converged = status == learner.Status.CONVERGED
     same_stability = (margin < 0) == (oracle_margin < 0)
     print(
@@ -193,8 +189,8 @@ def main(argv=None):
             TRACKING_SETTINGS.interval, TRACKING_SETTINGS.intervals,
         )  # fmt: skip
         ref_times.append(time.perf_counter() - start)
-        ref_errors.append(float(rel_error(K_ref, K_oracle[draw, follower])))
-        ref_vs_rfjax.append(float(rel_error(K_ref, K[draw, follower])))
+        ref_errors.append(float(oracle.gain_error(K_ref, K_oracle[draw, follower])))
+        ref_vs_rfjax.append(float(oracle.gain_error(K_ref, K[draw, follower])))
     numpy_s = float(np.median(ref_times))
     print(f"reference: {[round(t, 2) for t in ref_times]} s per problem, error vs oracle ≤ {max(ref_errors):.1e}")
 
@@ -207,7 +203,7 @@ def main(argv=None):
         K_are = scipy_are(systems, args.gamma)
         are_passes.append(time.perf_counter() - start)
     are_s = float(np.median(are_passes)) / problems
-    are_errors = rel_error(K_are.reshape(K.shape), K_oracle)
+    are_errors = oracle.gain_error(K_are.reshape(K.shape), K_oracle)
     print(f"scipy CARE: {are_s * 1e3:.3f} ms per problem, error vs oracle ≤ {are_errors.max():.1e}")
 
     flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval,

@@ -39,11 +39,6 @@ from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_SETTINGS, collect_tracking
 TRACKING_BAR, PLANT_BAR = 1e-5, 1e-6
 
 
-def rel_error(K, K_ref):
-    K, K_ref = np.asarray(K), np.asarray(K_ref)
-    return np.linalg.norm(K - K_ref, axis=(-2, -1)) / np.linalg.norm(K_ref, axis=(-2, -1))
-
-
 def split_timing(collect, learn, repeats):
     """Median collection and learning times (and first-call times), the data and the result."""
     t_collect, _, first_collect, data = _common.timed(collect, repeats=repeats)
@@ -67,7 +62,7 @@ def tracking_point(count, gammas, repeats):
     )
     A, B, C = rotorcraft.matrices(params)
     gain = oracle.tracking_lqr(A[:, None], B[:, None], C[:, None], PAPER_Q, PAPER_R, jnp.asarray(gammas))
-    error = float(rel_error(result.K, gain.K).max())
+    error = float(oracle.gain_error(result.K, gain.K).max())
     converged = bool(np.all(np.asarray(result.status) == learner.Status.CONVERGED))
     if error > TRACKING_BAR or not converged:
         raise SystemExit(f"validation failed at batch {count}, G = {len(gammas)}: error {error:.2e}, converged {converged}")
@@ -110,7 +105,7 @@ def dimension_point(n, count, gamma, repeats, rate):
 
     t_c, t_l, compile_s, _, result = split_timing(collect, lambda data: learner.learn(data, Rj, K0), repeats)
     K_oracle = oracle.discounted_lqr(A, B, Q, R, gamma)[1]
-    error = float(rel_error(result.K[:, 0], K_oracle).max())
+    error = float(oracle.gain_error(result.K[:, 0], K_oracle).max())
     converged = bool(np.all(np.asarray(result.status) == learner.Status.CONVERGED))
     if error > PLANT_BAR or not converged:
         raise SystemExit(f"validation failed at n = {n}: error {error:.2e}, converged {converged}")

@@ -252,6 +252,11 @@ def plot_all(stage: Path, manifest: dict, cols: dict, summary: dict) -> None:
         plt.close(fig)
 
 
+def _bin_means(values: np.ndarray, index: np.ndarray, bins: int) -> np.ndarray:
+    """Mean of ``values`` in each of ``bins`` bins (``index``: the bin of each value); NaN where empty."""
+    return np.array([values[index == b].mean() if (index == b).any() else np.nan for b in range(bins)])
+
+
 def _stable_vs_ratio(plt, cols, gammas, manifest):
     finite = np.isfinite(cols["gamma_critical"])
     ratio = cols["gamma_ratio"][finite]
@@ -262,8 +267,7 @@ def _stable_vs_ratio(plt, cols, gammas, manifest):
         centre = np.sqrt(edges[:-1] * edges[1:])
         for key, label, style in (("oracle_stable", "oracle gain", "-"), ("learned_stable", "learned gain", "--")):
             stable = cols[key][finite]
-            frac = np.array([stable[index == b].mean() if (index == b).any() else np.nan for b in range(centre.size)])
-            ax.plot(centre, frac, style, marker="o", ms=3, label=label)
+            ax.plot(centre, _bin_means(stable, index, centre.size), style, marker="o", ms=3, label=label)
         ax.set_xscale("log")
     ax.axvline(1.0, color="grey", lw=0.8)
     n_inf = int((~np.isfinite(cols["gamma_critical"][:: len(gammas)])).sum())
@@ -338,8 +342,7 @@ def _critical_vs_params(plt, cols, gammas, manifest):
     axes[0].legend(fontsize=7)
     edges = np.linspace(omega.min(), omega.max(), 16)
     index = np.clip(np.digitize(omega, edges) - 1, 0, edges.size - 2)
-    share = [finite[index == b].mean() if (index == b).any() else np.nan for b in range(edges.size - 1)]
-    axes[1].plot(0.5 * (edges[:-1] + edges[1:]), share, marker="o")
+    axes[1].plot(0.5 * (edges[:-1] + edges[1:]), _bin_means(finite, index, edges.size - 1), marker="o")
     axes[1].set(xlabel="ω = √(-a1) of the slower attitude loop [rad/s]",
                 ylabel=f"fraction with finite γ_c (≤ {manifest['config']['gamma_max']:g})")  # fmt: skip
     axes[2].set(xlabel="its damping ratio -a2 / (2ω)")

@@ -16,6 +16,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from rfjax.oracle import gain_error  # noqa: E402
+
 DPI = 110
 COLORS = plt.get_cmap("tab10").colors[:5]
 AXES = ("x", "y", "z")
@@ -230,7 +232,7 @@ def _convergence(s, r):
 
 
 def _learned_vs_oracle(s, r):
-    from .paper_formation import CONTROLLER_LABELS, CONTROLLERS, position_metrics, predicted_error, rel_error
+    from .paper_formation import CONTROLLER_LABELS, CONTROLLERS, position_metrics, predicted_error
 
     K_star = r.oracle["K"][:, 0]
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
@@ -247,9 +249,9 @@ def _learned_vs_oracle(s, r):
     ax = axes[1]
     idx = np.arange(5)
     bars = (
-        (rel_error(r.episodes.K[:, 0, :, :12], K_star[..., :12]), "K_f, several episodes"),
-        (rel_error(r.episodes.K[:, 0], K_star), "K, several episodes"),
-        (rel_error(r.single.K[:, 0, :, :12], K_star[..., :12]), "K_f, one flight"),
+        (gain_error(r.episodes.K[:, 0, :, :12], K_star[..., :12]), "K_f, several episodes"),
+        (gain_error(r.episodes.K[:, 0], K_star), "K, several episodes"),
+        (gain_error(r.single.K[:, 0, :, :12], K_star[..., :12]), "K_f, one flight"),
     )
     for k, (values, label) in enumerate(bars):
         ax.bar(idx + (k - 1) * 0.27, values, width=0.27, label=label)
@@ -285,7 +287,6 @@ def _learned_vs_oracle(s, r):
 
 
 def _tradeoff(s, r):
-    from .paper_formation import rel_error
 
     tr = r.tradeoff
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.0))
@@ -300,7 +301,7 @@ def _tradeoff(s, r):
     axes[1].set_title("Closed-loop margin; γ* of eq. (20) = 0 for this plant", fontsize=9)
     order = np.argsort(r.gammas)
     g = r.gammas[order]
-    err = rel_error(r.episodes.K, r.oracle["K"])[:, order]  # [5, G]
+    err = gain_error(r.episodes.K, r.oracle["K"])[:, order]  # [5, G]
     cond = r.episodes.cond[:, order]
     iterations = r.episodes.iterations[:, order].max(axis=0)
     axes[2].loglog(g, err.max(axis=0), "o-", color="C0", label="max gain error ‖K − K*‖/‖K*‖ (left)")

@@ -44,6 +44,7 @@ import numpy as np
 from rfjax._options import Option, add_options, gamma_list, nonnegative_int, positive_float, positive_int, resolve
 from rfjax._output import staged_directory, write_json_atomic
 from rfjax.cli import UsageError
+from rfjax.oracle import gain_error
 
 # Fixed numerics of the scenario (DESIGN §2, rfjax.tracking.TRACKING_SETTINGS).
 DT = 0.005  # RK4 step [s], learning and flight
@@ -384,11 +385,6 @@ def _krylov_basis(A_s, sigma, rtol=1e-10):
 # ---- metrics and the summary ------------------------------------------------------------
 
 
-def rel_error(K, K_ref):
-    """‖K - K_ref‖_F / ‖K_ref‖_F over the last two axes."""
-    return np.linalg.norm(K - K_ref, axis=(-2, -1)) / np.linalg.norm(K_ref, axis=(-2, -1))
-
-
 def speed_bias(E, leader0):
     """Steady-state position error [m] at the leader's velocity: ‖(E ς_v)[:3]‖, E [..., 4, 8] -> [...].
 
@@ -447,8 +443,8 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
         followers.append(
             {
                 "name": s.names[i],
-                "gain_rel_error_Kf": float(rel_error(ep.K[i, 0, :, :12], K_star[i, :, :12])),
-                "gain_rel_error_K": float(rel_error(ep.K[i, 0], K_star[i])),
+                "gain_rel_error_Kf": float(gain_error(ep.K[i, 0, :, :12], K_star[i, :, :12])),
+                "gain_rel_error_K": float(gain_error(ep.K[i, 0], K_star[i])),
                 "iterations": int(ep.iterations[i, 0]),
                 "status": status_name(ep.status[i, 0]),
                 "data_rank": int(ep.rank[i, 0]),
@@ -472,7 +468,7 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
                     "identifiable_unknowns_in_theory": _identifiable_unknowns(basis.shape[1]),
                     "identifiable_Kf_entries": int(ident[:, :12].sum()),
                     "identifiable_Ks_entries": int(ident[:, 12:].sum()),
-                    "gain_rel_error_Kf": float(rel_error(sf.K[i, 0, :, :12], K_star[i, :, :12])),
+                    "gain_rel_error_Kf": float(gain_error(sf.K[i, 0, :, :12], K_star[i, :, :12])),
                     "gain_rel_error_Ks_on_reference_subspace": float(
                         np.linalg.norm(dKs) / np.linalg.norm(K_star[i, :, 12:] @ basis)
                     ),
@@ -512,7 +508,7 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
             "learned": [
                 {
                     "gamma": float(g),
-                    "max_gain_rel_error_K": float(rel_error(ep.K[:, k], r.oracle["K"][:, k]).max()),
+                    "max_gain_rel_error_K": float(gain_error(ep.K[:, k], r.oracle["K"][:, k]).max()),
                     "max_condition_number": float(ep.cond[:, k].max()),
                     "max_iterations": int(ep.iterations[:, k].max()),
                     "max_predicted_bias_m": float(speed_bias(r.oracle["E"][:, k], s.leader0).max()),

@@ -18,9 +18,8 @@ def vech_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def vech(M):
-    """``[..., n, n] -> [..., n(n+1)/2]``."""
-    rows, cols = vech_indices(M.shape[-1])
-    return M[..., rows, cols]
+    """``[..., n, n] -> [..., n(n+1)/2]``, by static slices (a gather is slower on CPU)."""
+    return jnp.concatenate([M[..., i, i:] for i in range(M.shape[-1])], axis=-1)
 
 
 def vech_outer(x):

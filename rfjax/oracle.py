@@ -191,6 +191,11 @@ def spectral_abscissa(M: jax.Array) -> jax.Array:
     return jnp.max(jnp.linalg.eigvals(M).real, axis=-1)
 
 
+def gain_error(K, K_ref) -> jax.Array:
+    """‖K − K_ref‖_F / ‖K_ref‖_F over the last two axes: how far a learned gain is from the oracle's."""
+    return jnp.linalg.norm(K - K_ref, axis=(-2, -1)) / jnp.linalg.norm(K_ref, axis=(-2, -1))
+
+
 def closed_loop_abscissa(A, B, K_f) -> jax.Array:
     """max Re λ(A + B K_f): the follower's stability margin under the gain K_f."""
     return spectral_abscissa(A + B @ K_f)

@@ -36,7 +36,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._vech import vech_outer
+from ._vech import vech, vech_outer
 
 OMEGA_MIN, OMEGA_MAX = 0.1, 10.0
 N_FREQ = 8
@@ -131,11 +131,6 @@ def _exploration_samples(nu: Exploration, T, h, steps: int, intervals: int):
     )
 
 
-def _upper(M):
-    """vech of ``[..., n, n]`` by static slices (a gather is slower on CPU)."""
-    return jnp.concatenate([M[..., i, i:] for i in range(M.shape[-1])], axis=-1)
-
-
 def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, steps: int, intervals: int, n_freq: int):
     """All E episodes of one problem (``X0 [E, n]``, ``keys [E]``); fields ``[G, E*intervals, ...]``.
 
@@ -170,7 +165,7 @@ def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, steps: int, inte
         errors = stages @ C.T
         cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [E, 4 steps]
         weighted = weights[:, None, :, None] * stages[None]  # [G, E, 4 steps, n]
-        int_xx = _upper(jnp.einsum("geki,ekj->geij", weighted, stages))
+        int_xx = vech(jnp.einsum("geki,ekj->geij", weighted, stages))
         int_xu = jnp.einsum("geki,eka->geia", weighted, inputs)
         return X_end, (X, X_end, int_xx, int_xu, weights @ cost.T, jnp.max(jnp.abs(stages)))
 

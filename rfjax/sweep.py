@@ -141,17 +141,16 @@ def sweep_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     return k_params, k_data
 
 
-def evaluate_draw(draw, key, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, shape: Shape) -> DrawResults:
+def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, shape: Shape) -> DrawResults:
     """Everything the sweep records for draw ``draw`` (a traced int): a :class:`DrawResults`.
 
-    ``key`` is the sweep's ``PRNGKey(seed)``; ``gammas [G]``, ``Q [4, 4]``, ``R [4, 4]``
+    ``k_params, k_data`` are the sweep's :func:`sweep_keys`; ``gammas [G]``, ``Q [4, 4]``, ``R [4, 4]``
     and the numbers are traced (a new grid of the same length does not recompile); the
     shapes and caps come from ``shape``. The data collection is that of
     :func:`rfjax.tracking.collect_tracking` with ``key = fold_in(data_key, draw)``.
     """
     F, G, E = shape.followers, gammas.shape[0], shape.episodes
     n = N_STATE + 8
-    k_params, k_data = jax.random.split(key)
     params, cfg = sample_draws(k_params, draw[None], F)
     params = jax.tree.map(lambda x: x[0], params)
     A, B, C = matrices(params)
@@ -179,7 +178,6 @@ def evaluate_draw(draw, key, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, s
         value = jnp.linalg.norm(oracle.tracking_bias(Ab, Bb, Cb, K_f, K_s) @ leader, axis=-1)
         return jnp.where(abscissa < 0, value, jnp.nan)
 
-    error = jnp.linalg.norm(learned.K - best.K, axis=(-2, -1)) / jnp.linalg.norm(best.K, axis=(-2, -1))
     return DrawResults(
         config=cfg[0].astype(jnp.int32),
         params=params.stack(),
@@ -187,7 +185,7 @@ def evaluate_draw(draw, key, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, s
         gamma_bound=oracle.discount_bound(B, C, Q, R),
         learned_abscissa=learned_abscissa,
         oracle_abscissa=oracle_abscissa,
-        gain_rel_error=error,
+        gain_rel_error=oracle.gain_error(learned.K, best.K),
         bias=bias(K_f, K_s, learned_abscissa),
         oracle_bias=bias(best.K_f, best.K_s, oracle_abscissa),
         iterations=learned.iterations,
@@ -199,7 +197,7 @@ def evaluate_draw(draw, key, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, s
 
 @functools.cache
 def step_function(shape: Shape, devices: tuple):
-    """Jitted ``f(draws [k], key, gammas, Q, R, dt, noise_scale, tol, gamma_max) -> DrawResults [k]``.
+    """Jitted ``f(draws [k], k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max) -> DrawResults [k]``.
 
     One call computes one draw per device: ``k = len(devices)``, and the draw axis is
     sharded over them. The shape is fixed, so no chunk size, resume or padding ever
@@ -213,7 +211,7 @@ def step_function(shape: Shape, devices: tuple):
     def local(draws, *shared):
         return jax.lax.map(lambda d: one(d, *shared), draws)
 
-    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P("draws"),) + (P(),) * 8, out_specs=P("draws"), check_vma=False)
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P("draws"),) + (P(),) * 9, out_specs=P("draws"), check_vma=False)
     return jax.jit(sharded), mesh
 
 
@@ -229,7 +227,7 @@ def _compiled_step(shape: Shape, devices: tuple, n_gammas: int):
 def _shared_arguments(config: SweepConfig):
     eye = np.eye(4)
     return (
-        jax.random.PRNGKey(config.seed),  # evaluate_draw splits it as sweep_keys does
+        *sweep_keys(config.seed),
         jnp.asarray(config.gammas, jnp.float64),
         jnp.asarray(config.q_weight * eye),
         jnp.asarray(config.r_weight * eye),
@@ -444,7 +442,7 @@ def load(dirs, *, require_complete: bool = True) -> tuple[dict, dict[str, np.nda
     ``0 .. draws - 1``. Arrays: ``draw [D]``, ``seconds [D]`` (compute time per draw)
     and the fields of :class:`DrawResults` with a leading ``[D]``.
     """
-    dirs = [Path(d) for d in ([dirs] if isinstance(dirs, (str, os.PathLike)) else dirs)]
+    dirs = _directories(dirs)
     manifests = []
     for d in dirs:
         m = _read_manifest(d)
@@ -474,6 +472,11 @@ def load(dirs, *, require_complete: bool = True) -> tuple[dict, dict[str, np.nda
             raise SweepError(f"{missing.size} of {total} draws missing, e.g. {example}; run the missing slices")
     manifest = dict(first, draw_start=int(draw.min()), draw_stop=int(draw.max()) + 1)
     return manifest, merged
+
+
+def _directories(dirs) -> list[Path]:
+    """One directory or several, as a list of paths."""
+    return [Path(d) for d in ([dirs] if isinstance(dirs, (str, os.PathLike)) else dirs)]
 
 
 def rows(results: dict[str, np.ndarray], gammas) -> dict[str, np.ndarray]:
@@ -622,11 +625,15 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _sessions(out: Path) -> list[dict]:
+    path = out / SESSIONS
+    return json.loads(path.read_text()) if path.exists() else []
+
+
 def record_session(out, timings: dict) -> None:
     """Append one session's timings (a run or a resume) to ``out``/sessions.json."""
-    path = Path(out) / SESSIONS
-    sessions = json.loads(path.read_text()) if path.exists() else []
-    write_json_atomic(path, sessions + [timings])
+    out = Path(out)
+    write_json_atomic(out / SESSIONS, _sessions(out) + [timings])
 
 
 def finish(dirs, out, *, extra_files=None) -> dict:
@@ -636,13 +643,13 @@ def finish(dirs, out, *, extra_files=None) -> dict:
     staging directory; everything lands in ``out`` together, or not at all. The timings
     are those of the chunks (compute time of every draw) and of every recorded session.
     """
-    dirs = [dirs] if isinstance(dirs, (str, os.PathLike)) else list(dirs)
+    dirs = _directories(dirs)
     manifest, results = load(dirs)
     config = manifest["config"]
     cols = rows(results, config["gammas"])
     summary = summarise(manifest, cols, results)
     compute = float(results["seconds"].sum())
-    sessions = [s for d in dirs if (Path(d) / SESSIONS).exists() for s in json.loads((Path(d) / SESSIONS).read_text())]
+    sessions = [s for d in dirs for s in _sessions(d)]
     summary["timings"] = {
         "compute_seconds_all_draws": compute,
         "draws_per_second": results["draw"].size / compute if compute > 0 else None,
