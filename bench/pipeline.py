@@ -1,15 +1,18 @@
 """Headline benchmark: random five-follower formations, the augmented 20-state tracking problem.
 
-Side by side, in one run, on the same problems and data settings (TRACKING_SETTINGS):
+Side by side, in one run, on the same problems:
 
 1. rfjax: data collection, learning and the stability check of A + B K_f, for the whole
    batch, in fixed-size chunks of draws (the last one padded, so nothing recompiles),
    spread over ``--devices`` CPU devices (default one per core), one host thread each;
+   with each learner of ``--learners``: the four channels (CHANNEL_SETTINGS: 3 episodes,
+   82 unknowns) and the paper's whole 290-unknown problem (TRACKING_SETTINGS: 30 episodes);
 2. the reference a user would otherwise write (bench/reference.py: solve_ivp with
    Kronecker accumulators per interval, numpy.linalg.lstsq per iteration), one agent at a
    time, on the first few problems, from the same initial states and exploration;
 3. scipy.linalg.solve_continuous_are on every problem with the model known (the bar a
-   model-free learner is held to).
+   model-free learner is held to): on the 20-state problem, and on its four channel
+   problems (6, 6, 4 and 4 states).
 
 Validation comes first: every learned gain against the oracle (core error bar 1e-5 for
 paper-type followers), every status converged, the learned followers stable exactly where
@@ -38,9 +41,16 @@ import numpy as np  # noqa: E402
 import reference  # noqa: E402
 import scipy.linalg as sl  # noqa: E402
 
-from rfjax import learner, oracle, rollout, rotorcraft  # noqa: E402
+from rfjax import blocks, learner, oracle, rollout, rotorcraft  # noqa: E402
 from rfjax.formation import N_REF  # noqa: E402
-from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_SETTINGS, collect_tracking, random_initial_states  # noqa: E402
+from rfjax.tracking import (  # noqa: E402
+    PAPER_Q,
+    PAPER_R,
+    TRACKING_BLOCKS,
+    TRACKING_SETTINGS,
+    collect_tracking,
+    random_initial_states,
+)
 
 FOLLOWERS = 5
 ERROR_BAR = 1e-5  # core issue's bar for paper-type followers
@@ -51,17 +61,20 @@ def chunk_key(data_key, chunk):
     return jax.random.fold_in(data_key, chunk)
 
 
-def run_chunk(params, gamma, key):
+def run_chunk(params, gamma, key, structure):
     """Collection, learning and the stability check for one chunk of draws ``[c, 5]``."""
     R, K0 = jnp.asarray(PAPER_R), jnp.zeros((N_INPUT, N_STATE + N_REF))
-    data = collect_tracking(params, PAPER_Q, [gamma], key=key)
-    result = learner.learn(data, R, K0)
+    data = collect_tracking(params, PAPER_Q, [gamma], key=key, structure=structure)
+    if structure == "channels":
+        result = blocks.learn_blocks(data, TRACKING_BLOCKS, R, K0)
+    else:
+        result = learner.learn(data, R, K0)
     A, B, _ = rotorcraft.matrices(params)
     margin = oracle.closed_loop_abscissa(A, B, result.K[..., 0, :, :N_STATE])
     return result.K[..., 0, :, :], result.status[..., 0], result.stats.iterations[..., 0], margin
 
 
-def run_all(params, gamma, data_key, chunk_draws, devices, timings=None):
+def run_all(params, gamma, data_key, chunk_draws, devices, structure, timings=None):
     """Every chunk, round-robin over ``devices``, one host thread each; results gathered on the host.
 
     Only per-draw arrays come back, so memory is bounded by the chunks in flight.
@@ -75,7 +88,8 @@ def run_all(params, gamma, data_key, chunk_draws, devices, timings=None):
         for c in range(first, chunks, len(devices)):
             start = time.perf_counter()
             part = jax.device_put(jax.tree.map(lambda x, c=c: x[c * chunk_draws : (c + 1) * chunk_draws], padded), device)
-            results[c] = [np.asarray(x) for x in jax.block_until_ready(run_chunk(part, gamma, chunk_key(data_key, c)))]
+            out = run_chunk(part, gamma, chunk_key(data_key, c), structure)
+            results[c] = [np.asarray(x) for x in jax.block_until_ready(out)]
             if timings is not None:
                 timings.append(time.perf_counter() - start)
 
@@ -124,6 +138,69 @@ def scipy_are(systems, gamma):
     return np.array(out)
 
 
+def scipy_are_channels(params, gamma):
+    """The same gains from scipy's CARE on the four channel problems of each follower (6, 6, 4 and 4 states)."""
+    A, B, C = (np.asarray(x) for x in rotorcraft.matrices(params))
+    system = oracle.tracking_system(A, B, C, jnp.asarray(PAPER_Q))
+    A_fs, B_fs, Q_bar = (np.asarray(x).reshape((-1,) + x.shape[-2:]) for x in (system.A, system.B, system.Q))
+    out = np.zeros((A_fs.shape[0], N_INPUT, N_STATE + N_REF))
+    for k in range(A_fs.shape[0]):
+        for block in TRACKING_BLOCKS:
+            s, u = np.asarray(block.states), np.asarray(block.inputs)
+            A_b, B_b, Q_b, R_b = A_fs[k][np.ix_(s, s)], B_fs[k][np.ix_(s, u)], Q_bar[k][np.ix_(s, s)], PAPER_R[np.ix_(u, u)]
+            D = sl.solve_continuous_are(A_b - 0.5 * gamma * np.eye(s.size), B_b, Q_b, R_b)
+            out[k][np.ix_(u, s)] = -np.linalg.solve(R_b, B_b.T @ D)
+    return out
+
+
+def time_learner(structure, params, gamma, data_key, chunk_draws, devices, repeats, K_oracle, oracle_margin):
+    """Validate one learner against the oracle, then time its passes: its figures, or SystemExit if invalid."""
+    problems = K_oracle.shape[0] * FOLLOWERS
+    # Compile (one chunk per device, concurrently), then validate a whole pass against the oracle.
+    first_chunks = jax.tree.map(lambda x: x[: chunk_draws * len(devices)], params)
+    start = time.perf_counter()
+    run_all(first_chunks, gamma, data_key, chunk_draws, devices, structure)
+    first_call = time.perf_counter() - start
+    steady = []
+    K, status, iterations, margin = run_all(params, gamma, data_key, chunk_draws, devices, structure, timings=steady)
+    compile_s = first_call - float(np.median(steady))
+    errors = oracle.gain_error(K, K_oracle)
+    converged = status == learner.Status.CONVERGED
+    same_stability = (margin < 0) == (oracle_margin < 0)
+    print(
+        f"{structure}: validation: ‖K - K_oracle‖/‖K_oracle‖ median {np.median(errors):.2e}, max {errors.max():.2e} "
+        f"(bar {ERROR_BAR:g}), {converged.sum()}/{problems} converged, stability agrees with the oracle on "
+        f"{same_stability.sum()}/{problems}, iterations {iterations.min()}..{iterations.max()}"
+    )
+    if not (errors.max() < ERROR_BAR and converged.all() and same_stability.all()):
+        raise SystemExit(f"{structure}: validation failed: not timing")
+    # Timed passes; then a new γ on one chunk must reuse the compiled code.
+    sizes = (rollout.collect_batch._cache_size(), learner.learn._cache_size())
+    passes, loads = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run_all(params, gamma, data_key, chunk_draws, devices, structure)
+        passes.append(time.perf_counter() - start)
+        loads.append(os.getloadavg()[0])
+    run_all(first_chunks, 2.0 * gamma, data_key, chunk_draws, devices, structure)
+    no_recompile = sizes == (rollout.collect_batch._cache_size(), learner.learn._cache_size())
+    per_problem = float(np.median(passes)) / problems
+    print(f"{structure}: passes {[round(t, 2) for t in passes]} s, {per_problem * 1e3:.3f} ms per problem, "
+          f"compile {compile_s:.1f} s")  # fmt: skip
+    return {
+        "s_per_problem": per_problem,
+        "compile_s": compile_s,
+        "pass_s": passes,
+        "load_average_after_each_pass": loads,
+        "seconds_for_1000_draws": per_problem * 1000 * FOLLOWERS,
+        "no_recompile_across_chunks_and_gamma": bool(no_recompile),
+        "median_error_vs_oracle": float(np.median(errors)),
+        "max_error_vs_oracle": float(errors.max()),
+        "mean_iterations": float(np.mean(iterations)),
+        "K": K,
+    }
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--draws", type=int, default=100, help="five-follower draws (default 100 = 500 problems)")
@@ -132,8 +209,12 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3, help="timed passes over all draws (median reported)")
     parser.add_argument("--reference-problems", type=int, default=3, help="problems run through the NumPy/SciPy reference")
     parser.add_argument("--devices", type=int, default=os.cpu_count(), help="CPU devices, one chunk each at a time")
+    parser.add_argument("--learners", default="channels,full", help="which learners to time: channels, full or both")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    structures = [part.strip() for part in args.learners.split(",") if part.strip()]
+    if not structures or set(structures) - {"channels", "full"}:
+        parser.error(f"--learners: a comma-separated list of channels and full, got {args.learners!r}")
 
     _common.use_cpu_devices(args.devices)
     env = _common.print_environment()
@@ -142,45 +223,18 @@ def main(argv=None):
     params = rotorcraft.sample(params_key, args.draws, FOLLOWERS)
     problems = args.draws * FOLLOWERS
     chunk_draws = min(args.chunk_draws, args.draws)
-
-    # Compile (one chunk per device, concurrently), then validate a whole pass against the oracle.
-    first_chunks = jax.tree.map(lambda x: x[: chunk_draws * len(devices)], params)
-    start = time.perf_counter()
-    run_all(first_chunks, args.gamma, data_key, chunk_draws, devices)
-    first_call = time.perf_counter() - start
-    steady = []
-    K, status, iterations, margin = run_all(params, args.gamma, data_key, chunk_draws, devices, timings=steady)
-    compile_s = first_call - float(np.median(steady))
-
     K_oracle, oracle_margin = oracle_gains(params, args.gamma, chunk_draws)
-    errors = oracle.gain_error(K, K_oracle)
-    converged = status == learner.Status.CONVERGED
-    same_stability = (margin < 0) == (oracle_margin < 0)
-    print(
-        f"validation: max ‖K - K_oracle‖/‖K_oracle‖ = {errors.max():.2e} (bar {ERROR_BAR:g}), "
-        f"{converged.sum()}/{problems} converged, stability agrees with the oracle on {same_stability.sum()}/{problems}, "
-        f"iterations {iterations.min()}..{iterations.max()}"
-    )
-    valid = bool(errors.max() < ERROR_BAR and converged.all() and same_stability.all())
-    if not valid:
-        raise SystemExit("validation failed: not timing")
+    timed = {
+        structure: time_learner(
+            structure, params, args.gamma, data_key, chunk_draws, devices, args.repeats, K_oracle, oracle_margin
+        )  # fmt: skip
+        for structure in structures
+    }
+    rss = _common.peak_rss_mb()
 
-    # Timed passes; then a new γ on one chunk must reuse the compiled code.
-    sizes = (rollout.collect_batch._cache_size(), learner.learn._cache_size())
-    rss_before = _common.peak_rss_mb()
-    passes, loads = [], []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        run_all(params, args.gamma, data_key, chunk_draws, devices)
-        passes.append(time.perf_counter() - start)
-        loads.append(os.getloadavg()[0])
-    run_all(first_chunks, 2.0 * args.gamma, data_key, chunk_draws, devices)
-    no_recompile = sizes == (rollout.collect_batch._cache_size(), learner.learn._cache_size())
-    rfjax_s = float(np.median(passes)) / problems
-    print(f"rfjax: passes {[round(t, 2) for t in passes]} s, {rfjax_s * 1e3:.2f} ms per problem, compile {compile_s:.1f} s")
-
-    # The reference, one agent at a time.
+    # The reference, one agent at a time, on the 290-unknown problem (its own 30 episodes).
     ref_times, ref_errors, ref_vs_rfjax = [], [], []
+    K_rfjax = timed[structures[0]]["K"]
     for i in range(min(args.reference_problems, problems)):
         draw, follower = divmod(i, FOLLOWERS)
         (Af, Bf, Cf), X0, signals = reference_inputs(params, args.gamma, data_key, chunk_draws, draw, follower)
@@ -191,56 +245,86 @@ def main(argv=None):
         )  # fmt: skip
         ref_times.append(time.perf_counter() - start)
         ref_errors.append(float(oracle.gain_error(K_ref, K_oracle[draw, follower])))
-        ref_vs_rfjax.append(float(oracle.gain_error(K_ref, K[draw, follower])))
+        ref_vs_rfjax.append(float(oracle.gain_error(K_ref, K_rfjax[draw, follower])))
     numpy_s = float(np.median(ref_times))
     print(f"reference: {[round(t, 2) for t in ref_times]} s per problem, error vs oracle ≤ {max(ref_errors):.1e}")
 
-    # The model-based solver, per problem.
+    # The model-based solver, per problem: the 20-state problem, and its four channels.
     system = oracle.tracking_system(*rotorcraft.matrices(params), jnp.asarray(PAPER_Q))
     systems = list(zip(*(np.asarray(x).reshape((problems,) + x.shape[2:]) for x in (system.A, system.B, system.Q))))
-    are_passes = []
+    are_passes, channel_passes = [], []
     for _ in range(args.repeats):
         start = time.perf_counter()
         K_are = scipy_are(systems, args.gamma)
         are_passes.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        K_are_channels = scipy_are_channels(params, args.gamma)
+        channel_passes.append(time.perf_counter() - start)
     are_s = float(np.median(are_passes)) / problems
-    are_errors = oracle.gain_error(K_are.reshape(K.shape), K_oracle)
-    print(f"scipy CARE: {are_s * 1e3:.3f} ms per problem, error vs oracle ≤ {are_errors.max():.1e}")
+    are_channels_s = float(np.median(channel_passes)) / problems
+    are_errors = oracle.gain_error(K_are.reshape(K_oracle.shape), K_oracle)
+    are_channel_errors = oracle.gain_error(K_are_channels.reshape(K_oracle.shape), K_oracle)
+    print(f"scipy CARE: {are_s * 1e3:.3f} ms per problem (20 states), {are_channels_s * 1e3:.3f} ms (four channels); "
+          f"error vs oracle ≤ {are_errors.max():.1e}, {are_channel_errors.max():.1e}")  # fmt: skip
 
-    flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval,
-                                  float(np.mean(iterations)))  # fmt: skip
-    rate = _common.matmul_rate()
-    result = {
-        "agent_problems": problems,
-        "rfjax_s_per_problem": rfjax_s,
+    result = {"agent_problems": problems}
+    if "full" in timed:
+        full = timed["full"]
+        flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval,
+                                      full["mean_iterations"])  # fmt: skip
+        rate = _common.matmul_rate()
+        result.update({
+            "rfjax_s_per_problem": full["s_per_problem"],
+            "speedup_vs_numpy": numpy_s / full["s_per_problem"],
+            "ratio_to_scipy_are": full["s_per_problem"] / are_s,
+            "compile_s": full["compile_s"],
+            "rfjax_pass_s": full["pass_s"],
+            "load_average_after_each_pass": full["load_average_after_each_pass"],
+            "seconds_for_1000_draws_at_this_rate": full["seconds_for_1000_draws"],
+            "no_recompile_across_chunks_and_gamma": full["no_recompile_across_chunks_and_gamma"],
+            "median_error_rfjax_vs_oracle": full["median_error_vs_oracle"],
+            "max_error_rfjax_vs_oracle": full["max_error_vs_oracle"],
+            "mean_iterations": full["mean_iterations"],
+            "flops_per_problem": flops,
+            "achieved_gflops": flops["total"] / full["s_per_problem"] / 1e9,
+            "matmul_gflops": rate,
+            "flop_limit_s_per_problem": flops["total"] / (rate * 1e9),
+        })  # fmt: skip
+    if "channels" in timed:
+        ch = timed["channels"]
+        result.update({
+            "channels_s_per_problem": ch["s_per_problem"],
+            "channels_ratio_to_scipy_are": ch["s_per_problem"] / are_s,
+            "channels_ratio_to_scipy_are_channels": ch["s_per_problem"] / are_channels_s,
+            "channels_seconds_for_1000_draws": ch["seconds_for_1000_draws"],
+            "channels_speedup_vs_numpy": numpy_s / ch["s_per_problem"],
+            "channels_compile_s": ch["compile_s"],
+            "channels_pass_s": ch["pass_s"],
+            "channels_load_average_after_each_pass": ch["load_average_after_each_pass"],
+            "channels_no_recompile_across_chunks_and_gamma": ch["no_recompile_across_chunks_and_gamma"],
+            "channels_median_error_vs_oracle": ch["median_error_vs_oracle"],
+            "channels_max_error_vs_oracle": ch["max_error_vs_oracle"],
+            "channels_mean_iterations": ch["mean_iterations"],
+        })  # fmt: skip
+    if len(timed) == 2:
+        result["full_over_channels_time"] = timed["full"]["s_per_problem"] / timed["channels"]["s_per_problem"]
+    result.update({
         "numpy_s_per_problem": numpy_s,
-        "speedup_vs_numpy": numpy_s / rfjax_s,
         "scipy_are_s_per_problem": are_s,
-        "ratio_to_scipy_are": rfjax_s / are_s,
-        "compile_s": compile_s,
-        "peak_rss_mb": _common.peak_rss_mb(),
-        "peak_rss_mb_after_validation_pass": rss_before,
+        "scipy_are_channels_s_per_problem": are_channels_s,
+        "peak_rss_mb": rss,
         "gamma": args.gamma,
         "draws": args.draws,
         "chunk_problems": chunk_draws * FOLLOWERS,
         "devices": len(devices),
-        "rfjax_pass_s": passes,
-        "load_average_after_each_pass": loads,
-        "seconds_for_1000_draws_at_this_rate": rfjax_s * 1000 * FOLLOWERS,
-        "no_recompile_across_chunks_and_gamma": bool(no_recompile),
         "reference_problems": len(ref_times),
         "reference_s": ref_times,
-        "max_error_rfjax_vs_oracle": float(errors.max()),
         "max_error_reference_vs_oracle": max(ref_errors),
-        "max_error_reference_vs_rfjax": max(ref_vs_rfjax),
+        f"max_error_reference_vs_rfjax_{structures[0]}": max(ref_vs_rfjax),
         "max_error_scipy_are_vs_oracle": float(are_errors.max()),
-        "mean_iterations": float(np.mean(iterations)),
-        "flops_per_problem": flops,
-        "achieved_gflops": flops["total"] / rfjax_s / 1e9,
-        "matmul_gflops": rate,
-        "flop_limit_s_per_problem": flops["total"] / (rate * 1e9),
+        "max_error_scipy_are_channels_vs_oracle": float(are_channel_errors.max()),
         "environment": env,
-    }
+    })  # fmt: skip
     _common.print_json(result)
     return result
 

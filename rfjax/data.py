@@ -73,6 +73,20 @@ class Sinusoids(NamedTuple):
     phases: bool = True
 
 
+class Block(NamedTuple):
+    """One decoupled block of a plant: the states, inputs and outputs (error channels) that are its own.
+
+    Index tuples into X, u and e. A partition of a plant into blocks (a tuple of them) says
+    which input drives which states and which error measures them, and nothing of the
+    dynamics: each block's data hold only its own signals, and its cost only its own
+    errors (the cost weight must not couple blocks).
+    """
+
+    states: tuple[int, ...]
+    inputs: tuple[int, ...]
+    outputs: tuple[int, ...] = ()  # () where the error is the state itself (rfjax.learn_lqr): the block's states
+
+
 class MeasurementNoise(NamedTuple):
     """White noise added to the recorded signals, as on a real vehicle's sensors.
 

@@ -178,13 +178,21 @@ class LearnResult(NamedTuple):
     stats: LearnStats
     identifiable: jax.Array  # [m, n] bool: entries of K the data determine
     history: jax.Array  # [max_iters + 1, m, n] K^0, K^1, ... (NaN after the last) if kept, else [0, m, n]
+    blocks: tuple = ()  # learned block by block (rfjax.blocks): each block's own LearnResult, in partition order
 
     def check(self) -> LearnResult:
         """Host-side: raise :class:`LearningError` naming every problem that is not ``converged``; else return self."""
         status = np.asarray(self.status)
         failed = np.argwhere(status != Status.CONVERGED)
+        by_block = [np.asarray(block.status) for block in self.blocks]
+
+        def line(index):
+            index = tuple(int(i) for i in index)
+            blocks = ", ".join(Status(int(b[index])).label for b in by_block)
+            return f"{index}: {Status(int(status[index])).label}" + (f" (blocks: {blocks})" if blocks else "")
+
         if failed.size:
-            lines = [f"{tuple(int(i) for i in index)}: {Status(int(status[tuple(index)])).label}" for index in failed[:10]]
+            lines = [line(index) for index in failed[:10]]
             kinds = sorted({Status(int(status[tuple(index)])) for index in failed})
             more = f" (and {len(failed) - 10} more)" if len(failed) > 10 else ""
             fixes = "; ".join(f"{s.label}: {s.message}" for s in kinds)
@@ -506,16 +514,15 @@ def _admissible(P0, value_determined, error_estimate):
 
 
 def _learn_qr(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, keep_history):
-    """One problem, one γ, by the reduced QR scheme of the module docstring.
+    """One problem, one γ, by the reduced QR scheme of the module docstring, where the fast path does not stand.
 
-    Policy iteration runs the fast step (D eliminated, triangular solves) where the value
-    block allows it; if its answer is not finite or the verdict finds entries of K
-    undetermined, it is redone with minimum-norm solves at every step, so that K is the
-    solution restricted to what the data determine.
+    Policy iteration with the minimum-norm solve at every step where D cannot be
+    eliminated (:func:`_solve_triangle`), so that K is the solution restricted to what the
+    data determine; the verdict by the triangle's estimate or, where that is doubtful, by
+    its SVD. :func:`learn` runs it on the problems that :func:`_learn_qr_fast` flags.
     """
     nv = data.delta_xx.shape[-1]
     m, n = K0.shape
-    rows_used = data.delta_xx.shape[0]
     finite, top, bottom, value_cond = _reduced(data)
     eliminate = value_cond < 0.1 / rank_rtol
 
@@ -523,24 +530,53 @@ def _learn_qr(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, 
         tri = _triangle(top, bottom, K, R)
         return tri, _solve_triangle(tri, nv, eliminate, rank_rtol)
 
-    def iterate(improve):
-        def step(K):
-            return jnp.linalg.solve(R, improve(K).reshape(m, n))
+    def step(K):
+        return jnp.linalg.solve(R, evaluate(K)[1][nv:].reshape(m, n))
 
-        K, it, change, history = _policy_iteration(step, K0, max_iters=max_iters, tol=tol, keep_history=keep_history)
-        tri, theta = evaluate(K)
-        verdict, residual = _verdict_from_triangle(tri, rows_used, K, R, nv, rank_rtol, theta)
-        return K, it, change, history, theta, verdict, residual / tri.b_norm
+    K, it, change, history = _policy_iteration(step, K0, max_iters=max_iters, tol=tol, keep_history=keep_history)
+    tri, theta = evaluate(K)
+    verdict, residual = _verdict_from_triangle(tri, data.delta_xx.shape[0], K, R, nv, rank_rtol, theta)
+    P0 = unvech(evaluate(K0)[1][:nv], n)
+    return _finish(data, finite, K, unvech(theta[:nv], n), P0, it, change, history, verdict, residual / tri.b_norm,
+                   R, tol, accuracy)  # fmt: skip
 
-    def robust():
-        return iterate(lambda K: evaluate(K)[1][nv:])
 
-    first = jax.lax.cond(eliminate, lambda: iterate(lambda K: _improved_gain(bottom, K, R)), robust)
-    K, verdict = first[0], first[5]
-    redo = eliminate & ~(jnp.all(jnp.isfinite(K)) & jnp.all(verdict.identifiable))
-    K, it, change, history, theta, verdict, residual = jax.lax.cond(redo, robust, lambda: first)
-    P0 = unvech(jax.lax.cond(eliminate, lambda: _value_block(top, bottom, K0, R), lambda: evaluate(K0)[1][:nv]), n)
-    return _finish(data, finite, K, unvech(theta[:nv], n), P0, it, change, history, verdict, residual, R, tol, accuracy)
+def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, keep_history):
+    """The fast path, without a branch, and whether its answer stands: one problem, one γ.
+
+    Policy iteration with D eliminated and triangular solves (:func:`_improved_gain`), the
+    verdict from the triangle's condition estimate. Where the value block, the gain block
+    or the final triangle is too close to singular for that, or K is not finite, ``sound``
+    is False and :func:`learn` solves the problem again by :func:`_learn_qr`. Without
+    branches it vectorises: small problems are solved many at a time.
+    """
+    nv = data.delta_xx.shape[-1]
+    m, n = K0.shape
+    finite, top, bottom, value_cond = _reduced(data)
+
+    def step(K):
+        return jnp.linalg.solve(R, _improved_gain(bottom, K, R).reshape(m, n))
+
+    K, it, change, history = _policy_iteration(step, K0, max_iters=max_iters, tol=tol, keep_history=keep_history)
+    tri = _triangle(top, bottom, K, R)
+    T22 = tri.T[nv:, nv:]
+    x_H = jsl.solve_triangular(T22, tri.rhs[nv:], lower=False)
+    x_D = jsl.solve_triangular(tri.T[:nv, :nv], tri.rhs[:nv] - tri.T[:nv, nv:] @ x_H, lower=False)
+    theta = jnp.concatenate([x_D, x_H]) / tri.scale
+    residual = jnp.sqrt(jnp.sum((tri.T @ (theta * tri.scale) - tri.rhs) ** 2) + tri.residual_rest**2)
+    estimate = _triangular_cond(tri.T)
+    verdict = _assess(tri.T, tri.scale, None, None, None, estimate, residual, data.delta_xx.shape[0], K, R, nv)
+    P0 = unvech(_value_block(top, bottom, K0, R), n)
+    d = jnp.abs(jnp.diag(T22))
+    sound = (
+        (value_cond < 0.1 / rank_rtol)  # D can be eliminated
+        & (jnp.min(d) > 1e3 * rank_rtol * jnp.max(d))  # the gain block's triangular solve (_solve_gain_block)
+        & (estimate < 0.1 / rank_rtol)  # the verdict by the triangle (_verdict_from_triangle)
+        & jnp.all(jnp.isfinite(K))
+    )
+    result = _finish(data, finite, K, unvech(theta[:nv], n), P0, it, change, history, verdict, residual / tri.b_norm,
+                     R, tol, accuracy)  # fmt: skip
+    return result, sound
 
 
 def _learn_svd(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, keep_history):
@@ -599,7 +635,7 @@ def _finish(data, finite, K, P, P0, it, change, history, verdict: _Verdict, resi
 _METHODS = {"qr": _learn_qr, "svd": _learn_svd}
 
 
-@partial(jax.jit, static_argnames=("max_iters", "method", "keep_history"))
+@partial(jax.jit, static_argnames=("max_iters", "method", "keep_history", "batch_size"))
 def learn(
     data: BellmanData,
     R,
@@ -611,6 +647,7 @@ def learn(
     rank_rtol=None,
     method: str = "qr",
     keep_history: bool = False,
+    batch_size: int = 1,
 ) -> LearnResult:
     """Algorithm 1 on collected data, for every problem and every discount factor, with its verdict.
 
@@ -638,7 +675,9 @@ def learn(
     ``method="svd"`` the minimum-norm solve of the whole N-row regressor by SVD at every
     iteration (slower, the reference). Problems are independent: one whose data are
     rank-deficient, diverged or non-finite gets its status and leaves the others as if
-    solved alone.
+    solved alone. ``batch_size``: problems vectorised together on the "qr" method's fast
+    path; it changes the speed (for the 27-unknown channel problems 32 at a time took
+    0.8x the CPU time of one at a time, and 1.6x the compile time), not the answer beyond roundoff.
     """
     if method not in _METHODS:
         raise ValueError(f"learn: method must be one of {tuple(_METHODS)}, got {method!r}")
@@ -659,16 +698,41 @@ def learn(
         shape = x.shape[len(batch) :]
         return jnp.broadcast_to(x.reshape((size, 1) + shape), (size, gammas) + shape).reshape((size * gammas,) + shape)
 
-    def one(args):
+    def one(args, solve=solve):
         dxx, ixx, ixu, ic, peak, R, K0, tol, accuracy, rank_rtol = args
         data = BellmanData(dxx, ixx, ixu, ic, None, peak)
         return solve(data, R, K0, tol=tol, accuracy=accuracy, rank_rtol=rank_rtol)
 
     fields = (data.delta_xx, data.int_xx, data.int_xu, data.int_cost)
     args = tuple(map(per_gamma, fields)) + tuple(map(per_problem, (data.max_abs_state, R, K0, tol, accuracy, rank_rtol)))
-    # One (problem, γ) at a time rather than one vmapped batch: on CPU each keeps its working
-    # set in cache, which is faster (bench/README.md), every LAPACK call stays unbatched
-    # (batched QR inside a multi-device shard_map can hang, DESIGN §6), and the branches of
-    # the verdict (lax.cond) run only where they are taken.
-    out = jax.lax.map(one, args)
+    if method == "svd":
+        # One (problem, γ) at a time rather than one vmapped batch: on CPU each keeps its working
+        # set in cache, which is faster (bench/README.md).
+        out = jax.lax.map(one, args)
+    else:
+        # The fast path for all, one (problem, γ) at a time unless batch_size says otherwise:
+        # on CPU each keeps its working set in cache (bench/README.md), and every LAPACK call
+        # stays unbatched (batched QR inside a multi-device shard_map can hang, DESIGN §6).
+        # Then, one by one, _learn_qr where its answer does not stand, with the branches of
+        # the verdict (lax.cond) run only where they are taken.
+        fast = partial(_learn_qr_fast, max_iters=max_iters, keep_history=keep_history)
+        first, sound = _map_in_batches(partial(one, solve=fast), args, batch_size)
+        out = jax.lax.map(lambda a: jax.lax.cond(a[0], lambda: a[1], lambda: one(a[2])), (sound, first, args))
     return jax.tree.map(lambda x: x.reshape(batch + (gammas,) + x.shape[1:]), out)
+
+
+def _map_in_batches(f, args, batch_size: int):
+    """``lax.map(f, args)``, vmapped over ``batch_size`` problems at a time (the last batch padded with copies)."""
+    size = jax.tree.leaves(args)[0].shape[0]
+    if batch_size <= 1 or size <= 1:
+        return jax.lax.map(f, args)
+    batch_size = min(batch_size, size)
+    chunks = -(-size // batch_size)
+    pad = chunks * batch_size - size
+
+    def batched(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return x.reshape((chunks, batch_size) + x.shape[1:])
+
+    out = jax.lax.map(jax.vmap(f), jax.tree.map(batched, args))
+    return jax.tree.map(lambda x: x.reshape((chunks * batch_size,) + x.shape[2:])[:size], out)

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import _checks
 from ._vech import vech_size
+from .blocks import check_block_gain, check_decoupled, check_partition, learn_blocks
 from .data import OMEGA_MAX, DataSettings, MeasurementNoise, Sinusoids
 from .learner import DEFAULT_ACCURACY, DEFAULT_MAX_ITERS, DEFAULT_TOL, learn
 from .rollout import BUILT_IN, collect_problems
@@ -148,6 +149,7 @@ def learn_lqr(
     initial_states=None,
     method="qr",
     return_data=False,
+    blocks=None,
 ):
     """Learn the discounted LQR gain of ẋ = A x + B u from data (Algorithm 1).
 
@@ -170,6 +172,13 @@ def learn_lqr(
 
     A plant with NaN or inf entries raises for a single problem and gets the status
     ``non-finite`` inside a batch, leaving the other problems as if solved alone.
+
+    ``blocks``: a partition of the states and inputs into decoupled blocks (a sequence of
+    :class:`~rfjax.data.Block` or ``(states, inputs)`` pairs), learned block by block
+    (:func:`rfjax.blocks.learn_blocks`); ``Q``, ``R`` and ``K0`` must be block diagonal over
+    it (refused otherwise, naming the entry). The whole plant is simulated and each block's
+    data recorded from its own signals, so a plant that does couple the blocks shows it in
+    the verdict. The default number of rows is then set by the largest block.
 
     Returns a :class:`~rfjax.learner.LearnResult` with batch shape ``[...]`` (and, with
     ``return_data=True``, also the :class:`~rfjax.data.BellmanData` it was learned from,
@@ -220,10 +229,17 @@ def learn_lqr(
     accuracy = DEFAULT_ACCURACY if accuracy is None else _checks.positive_number("accuracy", accuracy)
     if method not in ("qr", "svd"):
         raise ValueError(f"method: must be 'qr' or 'svd', got {method!r}")
+    size_n, size_m = n, m  # the largest least-squares problem, which sets the default rows
+    if blocks is not None:
+        blocks = check_partition(blocks, n, m)
+        check_decoupled("Q", Q, blocks, "states")
+        check_decoupled("R", R, blocks, "inputs")
+        check_block_gain("K0", K0, blocks)
+        size_n, size_m = max(((len(b.states), len(b.inputs)) for b in blocks), key=lambda s: vech_size(s[0]) + s[0] * s[1])
     spec, rms, top_frequency = exploration_spec(exploration, m, noise_scale)
     rate = max(float(np.max(np.abs(eigenvalues), initial=0.0)), top_frequency)
     settings = data_settings(
-        n, m, rate, dt=dt, interval=interval, intervals=intervals, episodes=episodes, noise_scale=noise_scale
+        size_n, size_m, rate, dt=dt, interval=interval, intervals=intervals, episodes=episodes, noise_scale=noise_scale
     )
     if rms is not None:
         settings = settings._replace(noise_scale=rms)
@@ -243,9 +259,13 @@ def learn_lqr(
     eye = jnp.broadcast_to(jnp.eye(n), (size, n, n))
     data = collect_problems(
         A_, B_, eye, Q_, K0_, X0, jnp.asarray(gamma.reshape(size, 1)), key_noise, settings, exploration=spec,
-        noise=noise,
+        noise=noise, blocks=blocks,
     )  # fmt: skip
-    result = learn(data, R_, K0_, max_iters=max_iters, tol=tol, accuracy=accuracy, method=method)
+    options = dict(max_iters=max_iters, tol=tol, accuracy=accuracy, method=method)
+    if blocks is None:
+        result = learn(data, R_, K0_, **options)
+    else:
+        result = learn_blocks(data, blocks, R_, K0_, **options)
     result = jax.tree.map(lambda x: x[:, 0].reshape(batch + x.shape[2:]), result)
     if return_data:
         return result, jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)

@@ -139,13 +139,39 @@ def _measured(x, std, key):
     return x + jnp.asarray(std, x.dtype) * jax.random.normal(key, x.shape, x.dtype)
 
 
-def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: int, intervals: int, exploration):
+def _accumulated(weights, stages, inputs, errors, Q):
+    """The interval integrals of eq. (28) from the stage samples ``[E, 4 steps, ·]``: Ixx, Ixu, Ic, each ``[G, E, ...]``."""
+    cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [E, 4 steps]
+    weighted = weights[:, None, :, None] * stages[None]  # [G, E, 4 steps, n]
+    int_xx = vech(jnp.einsum("geki,ekj->geij", weighted, stages))
+    int_xu = jnp.einsum("geki,eka->geia", weighted, inputs)
+    return int_xx, int_xu, weights @ cost.T
+
+
+def _by_block(blocks, stages, inputs, errors, Q):
+    """Each block's own signals and cost weight, ``[(stages, inputs, errors, Q_b), ...]``; without blocks, the whole."""
+    if blocks is None:
+        return [(stages, inputs, errors, Q)]
+    return [
+        (
+            stages[..., np.asarray(b.states)],
+            inputs[..., np.asarray(b.inputs)],
+            errors[..., np.asarray(b.outputs)],
+            Q[np.ix_(b.outputs, b.outputs)],
+        )
+        for b in blocks
+    ]
+
+
+def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: int, intervals: int, exploration, blocks):
     """All E episodes of one problem (``X0 [E, n]``, ``keys [E]``); fields ``[G, E*intervals, ...]``.
 
     Per interval, the RK4 recurrence X_{k+1} = Φ X_k + Γ w_k (w_k: the exploration at the
     step's three stage times) is the only sequential part; the stage states and inputs of
     all steps and episodes follow from (X_k, w_k) by one matrix product, and the weighted
-    sums of the accumulators by batched products over the stages.
+    sums of the accumulators by batched products over the stages. With ``blocks`` (a
+    tuple of :class:`~rfjax.data.Block`), the whole plant is simulated and each block's
+    data are recorded from its own signals: a tuple of BellmanData, one per block.
     """
     n, m = B.shape
     E = X0.shape[0]
@@ -174,7 +200,7 @@ def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: in
         def step(X, g):
             return X @ Phi_t + g, X
 
-        X_end, Xk = jax.lax.scan(step, X, forcing_i)
+        X_end, Xk = jax.lax.scan(step, X, forcing_i, unroll=True)
         Xk = jnp.swapaxes(Xk, 0, 1)  # [E, steps, n]
         stages = (Xk @ Sx_t + w_i @ Sw_t).reshape(E, 4 * steps, n)  # step-major, then stage
         inputs = (Xk @ Ux_t + w_i @ Uw_t).reshape(E, 4 * steps, m)
@@ -187,34 +213,54 @@ def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: in
             stages = _measured(stages, noise.state, k_x).at[:, 0].set(X_start)  # the interval's first sample
             inputs = _measured(inputs, noise.input, k_u)
             errors = _measured(errors, noise.error, k_e)
-        cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [E, 4 steps]
-        weighted = weights[:, None, :, None] * stages[None]  # [G, E, 4 steps, n]
-        int_xx = vech(jnp.einsum("geki,ekj->geij", weighted, stages))
-        int_xu = jnp.einsum("geki,eka->geia", weighted, inputs)
-        return X_end, (X_start, X_stop, int_xx, int_xu, weights @ cost.T, peak)
+        integrals = [_accumulated(weights, *signals) for signals in _by_block(blocks, stages, inputs, errors, Q)]
+        return X_end, (X_start, X_stop, integrals, peak)
 
     scanned = (w, forcing, jnp.arange(intervals))
-    _, (X_start, X_end, int_xx, int_xu, int_cost, peak) = jax.lax.scan(one_interval, X0, scanned)
+    _, (X_start, X_end, integrals, peak) = jax.lax.scan(one_interval, X0, scanned)
     discount = jnp.exp(-gamma * T)[:, None, None, None]
-    delta_xx = discount * vech_outer(X_end)[None] - vech_outer(X_start)[None]  # [G, I, E, nv]
 
     def rows(x):  # [G, I, E, ...] -> [G, E*I, ...], episode-major
         x = jnp.swapaxes(x, 1, 2)
         return x.reshape(x.shape[:1] + (-1,) + x.shape[3:])
 
     gamma_first = partial(jnp.moveaxis, source=1, destination=0)  # scan stacks intervals first
-    return BellmanData(
-        rows(delta_xx), rows(gamma_first(int_xx)), rows(gamma_first(int_xu)), rows(gamma_first(int_cost)), gamma,
-        jnp.max(peak),
-    )  # fmt: skip
+    states = [slice(None)] if blocks is None else [np.asarray(b.states) for b in blocks]
+    data = tuple(
+        BellmanData(
+            rows(discount * vech_outer(X_end[..., s])[None] - vech_outer(X_start[..., s])[None]),  # δ [G, I, E, nv]
+            rows(gamma_first(int_xx)),
+            rows(gamma_first(int_xu)),
+            rows(gamma_first(int_cost)),
+            gamma,
+            jnp.max(peak),
+        )  # fmt: skip
+        for s, (int_xx, int_xu, int_cost) in zip(states, integrals)
+    )
+    return data[0] if blocks is None else data
 
 
-_STATIC = ("steps_per_interval", "intervals", "exploration")
+_STATIC = ("steps_per_interval", "intervals", "exploration", "blocks")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
 def collect(
-    A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN
+    A,
+    B,
+    C,
+    Q,
+    K0,
+    X0,
+    gamma,
+    key,
+    dt,
+    noise_scale,
+    noise=None,
+    *,
+    steps_per_interval,
+    intervals,
+    exploration=BUILT_IN,
+    blocks=None,
 ) -> BellmanData:
     """Simulate Ẋ = A X + B u, u = K0 X + ν(t), from each initial state; record eq. (28)'s data.
 
@@ -229,33 +275,71 @@ def collect(
     ``e * intervals + i``.
     """
     keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(X0.shape[0]))
-    return _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps_per_interval, intervals, exploration)
+    return _episodes(
+        A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps_per_interval, intervals, exploration, blocks
+    )
 
 
-@partial(jax.jit, static_argnames=_STATIC)
+@partial(jax.jit, static_argnames=_STATIC + ("batch_size",))
 def collect_batch(
-    A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN
+    A,
+    B,
+    C,
+    Q,
+    K0,
+    X0,
+    gamma,
+    key,
+    dt,
+    noise_scale,
+    noise=None,
+    *,
+    steps_per_interval,
+    intervals,
+    exploration=BUILT_IN,
+    blocks=None,
+    batch_size=None,
 ) -> BellmanData:
     """:func:`collect` for a batch of problems stacked on a leading axis of every argument.
 
     One compiled call integrates every problem (all agents, draws and discount factors),
-    one problem after another; outputs have the leading axis in front of BellmanData's shapes.
+    ``batch_size`` problems at a time (default one); outputs have the leading axis in
+    front of BellmanData's shapes.
     """
-    one = partial(collect.__wrapped__, steps_per_interval=steps_per_interval, intervals=intervals, exploration=exploration)
+    one = partial(
+        collect.__wrapped__, steps_per_interval=steps_per_interval, intervals=intervals, exploration=exploration,
+        blocks=blocks,
+    )  # fmt: skip
     # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
-    # CPU each keeps its working set in cache, which is faster (bench/README.md).
-    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise))
+    # CPU each keeps its working set in cache, which is faster for the 20-state problem
+    # (bench/README.md); small problems (a few episodes, or blocks) gain from a vmapped batch.
+    args = (A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise)
+    return jax.lax.map(lambda args: one(*args), args, batch_size=batch_size)
 
 
 def collect_problems(
-    A, B, C, Q, K0, X0, gamma, key, settings: DataSettings, *, exploration=BUILT_IN, noise=None
+    A,
+    B,
+    C,
+    Q,
+    K0,
+    X0,
+    gamma,
+    key,
+    settings: DataSettings,
+    *,
+    exploration=BUILT_IN,
+    noise=None,
+    blocks=None,
+    batch_size=None,
 ) -> BellmanData:
     """Collect ``[size]`` problems with the data settings ``settings``; problem i explores with ``fold_in(key, i)``.
 
     Every argument has the leading axis ``[size]`` (``gamma [size, G]``, ``X0 [size, E, n]``)
     except ``settings``; ``noise`` is a :class:`~rfjax.data.MeasurementNoise` whose fields
     broadcast against ``[size, channels]``, or ``None``. The seeding is the one contract
-    that makes a problem's data independent of the batch it is computed in.
+    that makes a problem's data independent of the batch it is computed in. ``blocks``
+    and ``batch_size`` as for :func:`collect_batch`.
     """
     size = X0.shape[0]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(size))
@@ -266,4 +350,5 @@ def collect_problems(
     return collect_batch(
         A, B, C, Q, K0, X0, gamma, keys, jnp.full(size, settings.dt, A.dtype), noise_scale, noise,
         steps_per_interval=settings.steps_per_interval, intervals=settings.intervals, exploration=exploration,
+        blocks=blocks, batch_size=batch_size,
     )  # fmt: skip

@@ -16,8 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks
-from .data import BellmanData, DataSettings
+from . import _checks, channels
+from ._vech import vech_size
+from .blocks import check_block_gain, check_decoupled, learn_blocks
+from .data import BellmanData, Block, DataSettings
 from .formation import N_REF
 from .learner import DEFAULT_ACCURACY, DEFAULT_MAX_ITERS, DEFAULT_TOL, LearnResult, learn
 from .lqr import check_measurement_noise, exploration_spec
@@ -27,8 +29,45 @@ from .rotorcraft import N_INPUT, N_STATE, RotorcraftParams, matrices, validate
 
 # 30 episodes of 13 intervals of 0.1 s (20 RK4 steps of 5 ms): 390 rows for 290 unknowns.
 TRACKING_SETTINGS = DataSettings(dt=0.005, steps_per_interval=20, intervals=13, episodes=30, noise_scale=1.0)
+# The channel learner: 4 such episodes, 52 rows for the 27 unknowns of a lateral channel (14 for z and ψ); with
+# 3 (39 rows), 7 of 150 random followers were ill-conditioned at γ = 12 s⁻¹, with 4 none.
+CHANNEL_SETTINGS = TRACKING_SETTINGS._replace(episodes=4)
 PAPER_Q = 100.0 * np.eye(4)
 PAPER_R = np.eye(4)
+STRUCTURES = ("channels", "full")
+
+
+def _structure(structure: str) -> str:
+    if structure not in STRUCTURES:
+        raise ValueError(
+            f"structure: must be one of {STRUCTURES} (the four channels, or the paper's whole 20-state problem), "
+            f"got {structure!r}"
+        )
+    return structure
+
+
+def _channel_blocks() -> tuple[Block, ...]:
+    """The four channels of X = [x; ς]: channel j (x, y, z, ψ) has its plant states, the reference's
+    position and rate of axis j (ς_j and ς_{j+4}), input j and output error j."""
+    blocks = []
+    for first, end, j in channels.LATERAL + channels.SECOND_ORDER:
+        blocks.append(Block(tuple(range(first, end)) + (N_STATE + j, N_STATE + 4 + j), (j,), (j,)))
+    return tuple(blocks)
+
+
+TRACKING_BLOCKS = _channel_blocks()
+
+
+def default_settings(structure: str) -> DataSettings:
+    """The data each learner needs by default: :data:`CHANNEL_SETTINGS` or :data:`TRACKING_SETTINGS`."""
+    return {"channels": CHANNEL_SETTINGS, "full": TRACKING_SETTINGS}[_structure(structure)]
+
+
+def problem_sizes(structure: str) -> tuple[int, ...]:
+    """Unknowns n(n+1)/2 + m n of each least-squares problem of a follower: (27, 27, 14, 14) or (290,)."""
+    shapes = [(len(b.states), len(b.inputs)) for b in TRACKING_BLOCKS] if _structure(structure) == "channels" else [
+        (N_STATE + N_REF, N_INPUT)]  # fmt: skip
+    return tuple(vech_size(n) + m * n for n, m in shapes)
 
 
 def random_initial_states(key, batch: tuple[int, ...], episodes: int, state_scale=1.0, reference_scale=1.0):
@@ -43,11 +82,12 @@ def collect_tracking(
     gammas,
     *,
     key,
-    settings=TRACKING_SETTINGS,
+    settings=None,
     K0=None,
     initial_states=None,
     exploration=None,
     measurement_noise=None,
+    structure: str = "channels",
 ):
     """Simulate every follower of ``params`` (batch ``[...]``) and record eq. (28)'s data.
 
@@ -55,10 +95,15 @@ def collect_tracking(
     share the trajectory. Follower ``i`` of the flattened batch draws its exploration
     from ``fold_in(key, i)``. ``exploration`` and ``measurement_noise`` as for
     :func:`rfjax.learn_lqr` (an exploration amplitude overrides ``settings.noise_scale``).
-    Returns BellmanData with batch ``[...]``.
+    ``structure="channels"`` records each channel's data from its own signals
+    (:data:`TRACKING_BLOCKS`; ``Q`` and ``K0`` must not couple channels) and returns a tuple
+    of four BellmanData (x, y, z, ψ); ``"full"`` returns one BellmanData of the 20-state
+    problem. Either has batch ``[...]``. ``settings`` defaults to :data:`CHANNEL_SETTINGS`
+    or :data:`TRACKING_SETTINGS`.
     """
     _checks.require_x64()
     validate(params)
+    structure = _structure(structure)
     gammas = _checks.as_float_array("gammas", gammas, 1)
     if gammas.ndim != 1 or np.any(gammas <= 0):
         raise ValueError(f"gammas: must be a 1-D list of discount factors > 0, got {gammas}")
@@ -66,6 +111,16 @@ def collect_tracking(
     _checks.square("Q", Q, 4)
     _checks.positive_semidefinite("Q", Q, strict=False)
     n = N_STATE + N_REF
+    K0 = np.zeros((N_INPUT, n)) if K0 is None else _checks.as_float_array("K0", K0, 2)
+    if K0.shape[-2:] != (N_INPUT, n):
+        raise ValueError(f"K0: must have shape [..., {N_INPUT}, {n}] (the gain [K_f, K_s]), got {K0.shape}")
+    blocks = None
+    if structure == "channels":
+        blocks = TRACKING_BLOCKS
+        check_decoupled("Q", Q, blocks, "outputs")
+        check_block_gain("K0", K0, blocks)
+    if settings is None:
+        settings = default_settings(structure)
     spec, rms, _ = exploration_spec(exploration, N_INPUT, None)
     if rms is not None:
         settings = settings._replace(noise_scale=rms)
@@ -78,15 +133,15 @@ def collect_tracking(
     if initial_states is None:
         initial_states = random_initial_states(k_x0, batch, settings.episodes)
     X0 = jnp.broadcast_to(jnp.asarray(initial_states), batch + (settings.episodes, n))
-    K0 = jnp.zeros((N_INPUT, n)) if K0 is None else jnp.asarray(K0)
 
     def flat(x, tail):
         return jnp.broadcast_to(x, batch + tail).reshape((size,) + tail)
 
     data = collect_problems(
         flat(system.A, (n, n)), flat(system.B, (n, N_INPUT)), flat(system.C, (4, n)), flat(jnp.asarray(Q), (4, 4)),
-        flat(K0, (N_INPUT, n)), flat(X0, (settings.episodes, n)), jnp.broadcast_to(jnp.asarray(gammas), (size, gammas.size)),
-        k_noise, settings, exploration=spec, noise=noise,
+        flat(jnp.asarray(K0), (N_INPUT, n)), flat(X0, (settings.episodes, n)),
+        jnp.broadcast_to(jnp.asarray(gammas), (size, gammas.size)), k_noise, settings, exploration=spec, noise=noise,
+        blocks=blocks,
     )  # fmt: skip
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)
 
@@ -98,7 +153,7 @@ def learn_tracking(
     key,
     Q=PAPER_Q,
     R=PAPER_R,
-    settings: DataSettings = TRACKING_SETTINGS,
+    settings: DataSettings | None = None,
     K0=None,
     initial_states=None,
     exploration=None,
@@ -108,7 +163,8 @@ def learn_tracking(
     accuracy=DEFAULT_ACCURACY,
     method: str = "qr",
     keep_history: bool = False,
-) -> tuple[LearnResult, BellmanData]:
+    structure: str = "channels",
+) -> tuple[LearnResult, BellmanData | tuple[BellmanData, ...]]:
     """Learn every follower's gain K_fs [4, 20] for every γ, model-free.
 
     ``params`` has batch ``[...]``; the result has batch ``[..., G]``. ``K0`` (default
@@ -116,17 +172,29 @@ def learn_tracking(
     stable) is the behaviour policy and the first policy evaluated. ``exploration``
     (``None``, a :class:`~rfjax.data.Sinusoids` or a signal ``nu(t) -> [4]``) and
     ``measurement_noise`` (a :class:`~rfjax.data.MeasurementNoise` on X [20], u [4], e [4])
-    as for :func:`rfjax.learn_lqr`. Returns the result and the data it was learned from.
+    as for :func:`rfjax.learn_lqr`.
+
+    ``structure="channels"`` (default) learns each follower as its four decoupled channels
+    (x, y, z, ψ: 27 + 27 + 14 + 14 unknowns, :func:`rfjax.blocks.learn_blocks`), knowing
+    which input drives which output and which reference axis belongs to it and nothing
+    else; ``Q``, ``R`` and ``K0`` must not couple channels (diagonal weights). The result's
+    ``blocks`` holds each channel's own result (status, rank, cond per channel).
+    ``"full"`` is the paper's own formulation, one 290-unknown problem per follower.
+    Returns the result and the data it was learned from (a tuple of four BellmanData
+    for the channels).
     """
+    structure = _structure(structure)
     R = _checks.as_float_array("R", R, 2)
     _checks.square("R", R, 4)
     _checks.positive_semidefinite("R", R, strict=True)
+    if structure == "channels":
+        check_decoupled("R", R, TRACKING_BLOCKS, "inputs")
     data = collect_tracking(
         params, Q, gammas, key=key, settings=settings, K0=K0, initial_states=initial_states, exploration=exploration,
-        measurement_noise=measurement_noise,
+        measurement_noise=measurement_noise, structure=structure,
     )  # fmt: skip
     K0 = jnp.zeros((N_INPUT, N_STATE + N_REF)) if K0 is None else jnp.asarray(K0)
-    result = learn(
-        data, jnp.asarray(R), K0, max_iters=max_iters, tol=tol, accuracy=accuracy, method=method, keep_history=keep_history
-    )
-    return result, data
+    options = dict(max_iters=max_iters, tol=tol, accuracy=accuracy, method=method, keep_history=keep_history)
+    if structure == "channels":
+        return learn_blocks(data, TRACKING_BLOCKS, jnp.asarray(R), K0, **options), data
+    return learn(data, jnp.asarray(R), K0, **options), data

@@ -26,7 +26,7 @@ def rel(a, b, axes=(-2, -1)):
 @pytest.fixture(scope="module")
 def paper_learning():
     params = rotorcraft.paper_followers()
-    result, data = rfjax.learn_tracking(params, GAMMAS, key=jax.random.PRNGKey(0), keep_history=True)
+    result, data = rfjax.learn_tracking(params, GAMMAS, key=jax.random.PRNGKey(0), keep_history=True, structure="full")
     A, B, C = rotorcraft.matrices(params)
     oracle = rfjax.tracking_lqr(A[:, None], B[:, None], C[:, None], PAPER_Q, PAPER_R, jnp.asarray(GAMMAS))
     return params, result, data, oracle
@@ -73,7 +73,9 @@ def test_one_constant_velocity_flight_is_rank_deficient_and_reported():
     x0[:, 2], x0[:, 6], x0[:, 9] = [3, -15], [15, 5], 5
     X0 = np.concatenate([x0, np.broadcast_to(leader, (2, 8))], axis=1)[:, None, :]
     settings = TRACKING_SETTINGS._replace(episodes=1, intervals=TRACKING_SETTINGS.rows)
-    result, data = rfjax.learn_tracking(params, [0.1], key=jax.random.PRNGKey(1), settings=settings, initial_states=X0)
+    result, data = rfjax.learn_tracking(
+        params, [0.1], key=jax.random.PRNGKey(1), settings=settings, initial_states=X0, structure="full"
+    )
     np.testing.assert_array_equal(result.status, Status.RANK_DEFICIENT)
     assert rfjax.status_name(result.status[0, 0]) == "rank-deficient"
     assert np.all(np.asarray(result.stats.rank) < 200)
@@ -91,7 +93,7 @@ def test_one_constant_velocity_flight_is_rank_deficient_and_reported():
 
 def test_failures_stay_in_their_own_problem():
     params = jax.tree.map(lambda x: x[:3], rotorcraft.paper_followers())
-    data = rfjax.tracking.collect_tracking(params, PAPER_Q, [0.3], key=jax.random.PRNGKey(2))
+    data = rfjax.tracking.collect_tracking(params, PAPER_Q, [0.3], key=jax.random.PRNGKey(2), structure="full")
     R, K0 = jnp.asarray(PAPER_R), jnp.zeros((4, 20))
     clean = learner.learn(data, R, K0)
     broken = data._replace(
@@ -107,7 +109,7 @@ def test_failures_stay_in_their_own_problem():
 
 def test_vmap_equals_a_python_loop_and_svd_agrees_with_qr():
     params = jax.tree.map(lambda x: x[1:3], rotorcraft.paper_followers())
-    data = rfjax.tracking.collect_tracking(params, PAPER_Q, [0.2, 0.7], key=jax.random.PRNGKey(3))
+    data = rfjax.tracking.collect_tracking(params, PAPER_Q, [0.2, 0.7], key=jax.random.PRNGKey(3), structure="full")
     R, K0 = jnp.asarray(PAPER_R), jnp.zeros((4, 20))
     batched = learner.learn(data, R, K0)
     for i in range(2):

@@ -64,9 +64,12 @@ def test_figures_are_pngs(run):
 
 def test_learned_gains_match_the_oracle(run):
     _, summary, _ = run
+    assert summary["learner"] == "channels"
     for f in summary["followers"]:
         assert f["status"] == "converged"
-        assert f["data_rank"] == f["unknowns"] == paper_scenario.UNKNOWNS
+        assert f["data_rank"] == f["unknowns"] == 82  # 27 + 27 + 14 + 14
+        assert [c["status"] for c in f["channels"]] == ["converged"] * 4
+        assert [c["data_rank"] for c in f["channels"]] == [27, 27, 14, 14]
         assert f["gain_rel_error_Kf"] < 1e-5
         assert f["gain_rel_error_K"] < 1e-5
 
@@ -95,6 +98,37 @@ def test_single_flight_identifies_exactly_the_feedback_gain(run):
         assert s["gain_rel_error_Kf"] < 1e-4
         assert s["gain_rel_error_Ks_on_reference_subspace"] < 1e-4
     assert results.single.identifiable.shape == (5, 1, N_INPUT, N_STATE + N_REF)
+
+
+def test_single_flight_as_channels_determines_every_axis_the_leader_moves_on(run):
+    # The same flight, learned as four channels: each of x, y, z has its two reference states
+    # spanned and is determined whole; the paper's leader never yaws, so the ψ channel's
+    # reference part is not, and the verdict says so (rank 5 of 14 there).
+    _, summary, results = run
+    for f in summary["followers"]:
+        s = f["single_flight_channels"]
+        by_channel = {c["channel"]: c for c in s["channels"]}
+        for name, unknowns in (("x", 27), ("y", 27), ("z", 14)):
+            assert by_channel[name]["status"] == "converged"
+            assert by_channel[name]["data_rank"] == by_channel[name]["unknowns"] == unknowns
+        assert by_channel["psi"]["status"] == "rank-deficient" and by_channel["psi"]["data_rank"] == 5
+        assert s["data_rank"] == 73 and s["status"] == "rank-deficient"
+        assert s["gain_rel_error_Kf"] < 1e-6
+    K_star = results.oracle["K"][:, 0]
+    for k in range(3):  # the x, y and z rows of K: whole, K_s included
+        error = np.linalg.norm(results.single_channels.K[:, 0, k] - K_star[:, k], axis=-1)
+        assert np.all(error < 1e-5 * np.linalg.norm(K_star[:, k], axis=-1))
+
+
+def test_second_manoeuvre_shows_which_gain_is_whole(run):
+    # Behind a leader that moves differently, the channel gain flies the oracle's steady state
+    # in position; the 290-unknown one-flight gain, right only on the flown subspace, does not.
+    _, summary, _ = run
+    for f in summary["followers"]:
+        second = f["second_manoeuvre"]
+        oracle = second["oracle"]["final_position_error_m"]
+        assert second["single_flight_channels"]["final_position_error_m"] == pytest.approx(oracle, rel=1e-3)
+        assert second["single_flight"]["final_position_error_m"] > 100 * oracle
 
 
 def test_observer_reaches_the_fixed_point_of_eq7(run):
@@ -131,7 +165,16 @@ def test_help_documents_every_option(monkeypatch, capsys):
 
 @pytest.mark.parametrize(
     "flags",
-    [["--gamma", "-1"], ["--episodes", "5"], ["--horizon", "2"], ["--seed", "x"], ["--compare-gammas", "0,1"]],
+    [
+        ["--gamma", "-1"],
+        ["--episodes", "2"],
+        ["--episodes", "5", "--learner", "full"],
+        ["--learner", "fast"],
+        ["--horizon", "2"],
+        ["--seed", "x"],
+        ["--compare-gammas", "0,1"],
+        ["--flight-yaw-rate", "nan"],
+    ],  # fmt: skip
 )
 def test_bad_option_exits_2_before_work(monkeypatch, capsys, tmp_path, flags):
     _paper_only(monkeypatch)

@@ -109,6 +109,12 @@ def positive_float(flag: str, value) -> float:
     return float(value)
 
 
+def finite_float(flag: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise UsageError(f"{flag}: must be a finite number, got {value!r}")
+    return float(value)
+
+
 def nonnegative_int(flag: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise UsageError(f"{flag}: must be an integer >= 0, got {value!r}")

@@ -72,6 +72,10 @@ def _directories(flag: str, value) -> list[str]:
     return [item.strip() for item in items]
 
 
+def _optional_positive_int(flag: str, value):
+    return None if value is None else positive_int(flag, value)
+
+
 def _text(flag: str, value) -> str:
     if not isinstance(value, str):
         raise UsageError(f"{flag}: must be a string, got {value!r}")
@@ -93,7 +97,22 @@ OPTIONS = [
     Option("dt", float, DEFAULTS.dt, "RK4 step of the data collection [s]", positive_float),
     Option("steps_per_interval", int, DEFAULTS.steps_per_interval, "RK4 steps per interval of eq. (28)", positive_int),
     Option("intervals", int, DEFAULTS.intervals, "intervals (rows) per episode", positive_int),
-    Option("episodes", int, DEFAULTS.episodes, "episodes per follower, each from its own x(0), ς(0)", positive_int),
+    Option(
+        "learner",
+        str,
+        DEFAULTS.learner,
+        "learn each follower as its four channels (82 unknowns) or whole (full: the paper's 290)",
+        _text,
+    ),
+    Option(
+        "episodes",
+        int,
+        None,
+        "episodes per follower, each from its own x(0), ς(0) (default: "
+        + ", ".join(f"{n} for {k}" for k, n in sweep.LEARNER_EPISODES.items())
+        + ")",
+        _optional_positive_int,
+    ),
     Option("noise_scale", float, DEFAULTS.noise_scale, "RMS of the exploration on every input", positive_float),
     Option("max_iters", int, DEFAULTS.max_iters, "policy-iteration cap", positive_int),
     Option("tol", float, DEFAULTS.tol, "policy-iteration tolerance on the relative change of K", positive_float),
@@ -119,7 +138,10 @@ def sweep_config(values: dict) -> sweep.SweepConfig:
     names = {f.name for f in dataclasses.fields(sweep.SweepConfig)}
     config = {k: v for k, v in values.items() if k in names}
     config["gammas"] = tuple(values["gammas"])
-    return sweep.SweepConfig(**config)
+    try:
+        return sweep.SweepConfig(**config)
+    except ValueError as err:  # a combination of options (learner and episodes), named in the message
+        raise UsageError(str(err)) from None
 
 
 def run(args: argparse.Namespace) -> int:

@@ -212,10 +212,13 @@ def _errors_along(history, K_star, columns):
 
 def _convergence(s, r):
     K_star = r.oracle["K"][:, 0]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2), sharey=True)
+    unknowns = int(r.episodes.stats.unknowns[0, 0])
+    channel_ranks = ", ".join(f"{int(r.single_channels.stats.rank[i, 0])}" for i in range(5))
     panels = (
-        (axes[0], r.episodes, slice(None), f"several episodes (rank {UNKNOWNS}/{UNKNOWNS}): whole gain K = [K_f, K_s]"),
-        (axes[1], r.single, slice(0, 12), "one flight (rank-deficient): K_f part"),
+        (axes[0], r.episodes, slice(None), f"several episodes ({unknowns} unknowns): whole gain K = [K_f, K_s]"),
+        (axes[1], r.single, slice(0, N_STATE), f"one flight, {UNKNOWNS} unknowns (rank-deficient): K_f part"),
+        (axes[2], r.single_channels, slice(None), f"one flight, four channels (ranks {channel_ranks} of 82): whole K"),
     )
     for ax, result, cols, title in panels:
         for i in range(5):
@@ -250,10 +253,11 @@ def _learned_vs_oracle(s, r):
     bars = (
         (gain_error(r.episodes.K[:, 0, :, :N_STATE], K_star[..., :N_STATE]), "K_f, several episodes"),
         (gain_error(r.episodes.K[:, 0], K_star), "K, several episodes"),
-        (gain_error(r.single.K[:, 0, :, :N_STATE], K_star[..., :N_STATE]), "K_f, one flight"),
+        (gain_error(r.single.K[:, 0, :, :N_STATE], K_star[..., :N_STATE]), "K_f, one flight, 290 unknowns"),
+        (gain_error(r.single_channels.K[:, 0], K_star), "K, one flight, four channels"),
     )
     for k, (values, label) in enumerate(bars):
-        ax.bar(idx + (k - 1) * 0.27, values, width=0.27, label=label)
+        ax.bar(idx + (k - 1.5) * 0.2, values, width=0.2, label=label)
     ax.set_yscale("log")
     ax.set_xticks(idx, [str(i + 1) for i in idx])
     ax.set_xlabel("follower")
@@ -263,8 +267,10 @@ def _learned_vs_oracle(s, r):
     ax = axes[2]
     final, _ = position_metrics(r.flights)
     predicted = np.linalg.norm(predicted_error(r.bias["E"], r.flights, s)[..., :3], axis=-1)
+    width = 0.8 / len(CONTROLLERS)
     for k, name in enumerate(CONTROLLERS):
-        ax.bar(idx + (k - 1.5) * 0.2, np.maximum(final[k], 1e-16), width=0.2, label=CONTROLLER_LABELS[name])
+        offset = (k - (len(CONTROLLERS) - 1) / 2) * width
+        ax.bar(idx + offset, np.maximum(final[k], 1e-16), width=width, label=CONTROLLER_LABELS[name])
     ax.scatter(
         idx,
         predicted[CONTROLLERS.index("oracle")],

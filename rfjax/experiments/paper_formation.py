@@ -44,16 +44,27 @@ from rfjax._output import staged_directory, write_json_atomic
 from rfjax._progress import Progress
 from rfjax.oracle import gain_error
 from rfjax.rotorcraft import N_STATE
-from rfjax.tracking import TRACKING_SETTINGS
+from rfjax.tracking import TRACKING_SETTINGS, default_settings, problem_sizes
 
-from ._options import Option, UsageError, add_options, gamma_list, nonnegative_int, positive_float, resolve
+from ._options import (
+    Option,
+    UsageError,
+    add_options,
+    finite_float,
+    gamma_list,
+    nonnegative_int,
+    positive_float,
+    resolve,
+)
 from .paper_scenario import (
     CONTROLLER_LABELS,
     CONTROLLERS,
     DT,
     FOLLOWER_POSITIONS,
+    LEARNERS,
     RMS_WINDOW,
-    UNKNOWNS,
+    SECOND_LEADER0,
+    SECOND_MANOEUVRE_CONTROLLERS,
     Results,
     Scenario,
     compute,
@@ -66,16 +77,28 @@ from .paper_scenario import (
 )
 
 
-def _rows_check(flag, value):
-    value = positive_int(flag, value)
-    intervals = TRACKING_SETTINGS.intervals
-    if value * intervals < UNKNOWNS:
-        need = -(-UNKNOWNS // intervals)
-        raise UsageError(
-            f"{flag}: {value} episodes of {intervals} intervals give {value * intervals} rows for "
-            f"{UNKNOWNS} unknowns; use at least {need}"
-        )
+def _learner_check(flag, value):
+    if value not in LEARNERS:
+        raise UsageError(f"{flag}: must be one of {', '.join(LEARNERS)} (the four channels, or the paper's 290 unknowns), "
+                         f"got {value!r}")  # fmt: skip
     return value
+
+
+def _episodes_check(flag, value):
+    return None if value is None else positive_int(flag, value)
+
+
+def _resolve_episodes(values) -> dict:
+    """The several-episode mode's episodes: the learner's default, and enough rows for its largest problem."""
+    settings, unknowns = default_settings(values["learner"]), max(problem_sizes(values["learner"]))
+    episodes = settings.episodes if values["episodes"] is None else values["episodes"]
+    if episodes * settings.intervals < unknowns:
+        raise UsageError(
+            f"--episodes: {episodes} episodes of {settings.intervals} intervals give {episodes * settings.intervals} "
+            f"rows for the {unknowns} unknowns of the {values['learner']} learner's largest problem; use at least "
+            f"{-(-unknowns // settings.intervals)}"
+        )
+    return {**values, "episodes": episodes}
 
 
 def _at_least(seconds):
@@ -114,11 +137,19 @@ OPTIONS = [
     Option("seed", int, 0, "seed of the exploration signals and the random episode states", nonnegative_int),
     Option("horizon", float, 30.0, "duration of the formation flight [s], at least 5", _at_least(RMS_WINDOW)),
     Option(
+        "learner",
+        str,
+        "channels",
+        "several-episode mode: learn each follower as its four channels (82 unknowns) or whole (full: 290)",
+        _learner_check,
+    ),
+    Option(
         "episodes",
         int,
-        30,
-        f"episodes of {TRACKING_SETTINGS.intervals} x {TRACKING_SETTINGS.interval:g} s per follower, several-episode mode",
-        _rows_check,
+        None,
+        f"episodes of {TRACKING_SETTINGS.intervals} x {TRACKING_SETTINGS.interval:g} s per follower, several-episode "
+        f"mode (default {default_settings('channels').episodes} for channels, {default_settings('full').episodes} for full)",
+        _episodes_check,
     ),
     Option("noise", float, 1.0, "RMS of the sum-of-sinusoids exploration on every input (both modes)", positive_float),
     Option(
@@ -127,6 +158,14 @@ OPTIONS = [
         60.0,
         "duration of the single learning flight [s] (one-flight mode; 60 s reach rank 161)",
         _at_least(1.0),
+    ),
+    Option(
+        "flight_yaw_rate",
+        float,
+        0.0,
+        "the leader's yaw rate during the single learning flight [rad/s] (the paper's leader: 0, which leaves the "
+        "ψ channel's reference gain undetermined)",
+        finite_float,
     ),
     Option("flight_iters", int, 16, "policy-iteration steps on the single flight's data (rank-deficient)", positive_int),
     Option("warmup", float, 15.0, "observer run time before the single learning flight starts [s]", _at_least(0.1)),
@@ -165,7 +204,7 @@ class Stages:
 
 
 def run(args) -> int:
-    values = resolve(args, OPTIONS)
+    values = _resolve_episodes(resolve(args, OPTIONS))
     stages = Stages(total=5)
     from . import paper_figures  # matplotlib: imported only when the command runs, not for --help
 
@@ -195,11 +234,14 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
     from rfjax.oracle import closed_loop_abscissa
 
     r = results
-    ep, sf = r.episodes, r.single
+    ep, sf, sc = r.episodes, r.single, r.single_channels
     K_star = r.oracle["K"][:, 0]
     final, rms = position_metrics(r.flights)
-    predicted = predicted_error(r.bias["E"], r.flights, s)  # [4, 5, 4]
-    measured = r.flights.slot_error[:, -1]  # [4, 5, 4]
+    second_final, _ = position_metrics(r.second)
+    second_E = r.bias["E"][[CONTROLLERS.index(c) for c in SECOND_MANOEUVRE_CONTROLLERS]]
+    second_predicted = predicted_error(second_E, r.second, s)
+    predicted = predicted_error(r.bias["E"], r.flights, s)  # [c, 5, 4]
+    measured = r.flights.slot_error[:, -1]  # [c, 5, 4]
     margins = np.asarray(closed_loop_abscissa(s.A[None], s.B[None], r.gains[..., :N_STATE]))  # [4, 5]
     observer_final = np.max(np.abs(r.flights.observer_error[0, -1]), axis=-1)
     fixed_point = np.asarray(desired_states(s.graph, r.flights.leader[0, -1], s.offsets))
@@ -230,6 +272,7 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
                     np.linalg.norm(measured[c["learned"], i, :3] - predicted[c["learned"], i, :3])
                 ),
                 "observer_final_error": float(observer_final[i]),
+                "channels": _channel_entries(ep, i),
                 "single_flight": {
                     "data_rank": int(sf.stats.rank[i, 0]),
                     "unknowns": int(sf.stats.unknowns[i, 0]),
@@ -246,11 +289,35 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
                     "max_real_eig_closed_loop": float(margins[c["single_flight"], i]),
                     "final_position_error_m": float(final[c["single_flight"], i]),
                 },
+                "single_flight_channels": {
+                    "data_rank": int(sc.stats.rank[i, 0]),
+                    "unknowns": int(sc.stats.unknowns[i, 0]),
+                    "status": status_name(sc.status[i, 0]),
+                    "iterations": int(sc.stats.iterations[i, 0]),
+                    "condition_number": float(sc.stats.cond[i, 0]),
+                    "error_estimate": float(sc.stats.error_estimate[i, 0]),
+                    "gain_rel_error_Kf": float(gain_error(sc.K[i, 0, :, :N_STATE], K_star[i, :, :N_STATE])),
+                    "gain_rel_error_Ks": float(gain_error(sc.K[i, 0, :, N_STATE:], K_star[i, :, N_STATE:])),
+                    "gain_rel_error_K": float(gain_error(sc.K[i, 0], K_star[i])),
+                    "channels": _channel_entries(sc, i),
+                    "max_real_eig_closed_loop": float(margins[c["single_flight_channels"], i]),
+                    "final_position_error_m": float(final[c["single_flight_channels"], i]),
+                },
+                "second_manoeuvre": {
+                    name: {
+                        "final_position_error_m": float(second_final[k, i]),
+                        "predicted_bias_m": float(np.linalg.norm(second_predicted[k, i, :3])),
+                        "final_yaw_error_rad": float(abs(r.second.slot_error[k, -1, i, 3])),
+                    }
+                    for k, name in enumerate(SECOND_MANOEUVRE_CONTROLLERS)
+                },
             }
         )
     tr = r.tradeoff
     return {
         "gamma": s.gamma,
+        "learner": values["learner"],
+        "second_manoeuvre_leader_initial_state": list(SECOND_LEADER0),
         "followers": followers,
         "figures": figures,
         "controllers": {
@@ -305,6 +372,24 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
     }
 
 
+def _channel_entries(result, i: int) -> list[dict]:
+    """Per channel (x, y, z, ψ) of follower ``i`` at the first γ: the verdict of each channel's own problem."""
+    from rfjax import status_name
+    from rfjax.channels import CHANNEL_NAMES
+
+    return [
+        {
+            "channel": name,
+            "status": status_name(part.status[i, 0]),
+            "data_rank": int(part.stats.rank[i, 0]),
+            "unknowns": int(part.stats.unknowns[i, 0]),
+            "condition_number": float(part.stats.cond[i, 0]),
+            "error_estimate": float(part.stats.error_estimate[i, 0]),
+        }
+        for name, part in zip(CHANNEL_NAMES, result.blocks)
+    ]
+
+
 def save_trajectories(path, s: Scenario, r: Results) -> None:
     f = r.flights
     np.savez_compressed(
@@ -325,16 +410,23 @@ def save_trajectories(path, s: Scenario, r: Results) -> None:
 
 def summary_table(summary) -> str:
     lines = [
-        f"γ = {summary['gamma']:g}; model-free gains from several episodes, flown in formation:",
+        f"γ = {summary['gamma']:g}; model-free gains from several episodes ({summary['learner']} learner), flown in "
+        "formation; one flight learned whole (290 unknowns) and as four channels; the second manoeuvre's final error:",
         f"{'follower':<28}{'|ΔKf|/|Kf|':>12}{'|ΔK|/|K|':>11}{'it':>4}{'status':>11}{'rank':>9}"
-        f"{'max Re λ':>10}{'final [m]':>11}{'bias [m]':>10}{'1-flight rank':>15}{'|ΔKf| 1-fl':>12}",
+        f"{'max Re λ':>10}{'final [m]':>11}{'bias [m]':>10}{'1-flight rank':>15}{'|ΔKf| 1-fl':>12}"
+        f"{'ch. rank':>10}{'|ΔK| ch.':>10}{'2nd [m]: 290':>14}{'ch.':>10}{'oracle':>10}",
     ]
     for f in summary["followers"]:
-        sf = f["single_flight"]
+        sf, sc, second = f["single_flight"], f["single_flight_channels"], f["second_manoeuvre"]
         lines.append(
             f"{f['name']:<28}{f['gain_rel_error_Kf']:>12.2e}{f['gain_rel_error_K']:>11.2e}{f['iterations']:>4}"
             f"{f['status']:>11}{f['data_rank']:>5}/{f['unknowns']:<3}{f['max_real_eig_closed_loop']:>10.3f}"
             f"{f['final_position_error_m']:>11.2e}{f['predicted_bias_m']:>10.2e}"
             f"{sf['data_rank']:>11}/{sf['unknowns']:<3}{sf['gain_rel_error_Kf']:>12.2e}"
+            f"{sc['data_rank']:>7}/{sc['unknowns']:<2}{sc['gain_rel_error_K']:>10.2e}"
+            + "".join(
+                f"{second[name]['final_position_error_m']:>{w}.2e}"
+                for name, w in zip(SECOND_MANOEUVRE_CONTROLLERS, (14, 10, 10))
+            )  # fmt: skip
         )
     return "\n".join(lines)

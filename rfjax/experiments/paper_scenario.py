@@ -16,7 +16,7 @@ import numpy as np
 from rfjax._vech import vech_size
 from rfjax.formation import N_REF
 from rfjax.rotorcraft import N_INPUT, N_STATE
-from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_SETTINGS
+from rfjax.tracking import PAPER_Q, PAPER_R, STRUCTURES, TRACKING_SETTINGS, default_settings
 
 # Fixed numerics of the scenario (DESIGN §2): the data of rfjax.tracking.TRACKING_SETTINGS
 # (RK4 steps of 5 ms, intervals of eq. (28) of 0.1 s, episodes of 13 intervals), with the
@@ -26,15 +26,20 @@ RECORD_EVERY = 10  # flight samples every 50 ms
 MAX_RATE_TIMES_DT = 0.1  # flight RK4: fastest closed-loop rate times step; 0.05 for the default gains
 RMS_WINDOW = 5.0  # [s] the RMS position error is taken over the last 5 s
 UNKNOWNS = vech_size(N_STATE + N_REF) + N_INPUT * (N_STATE + N_REF)  # n(n+1)/2 + m n: 290 for n = 20, m = 4
+LEARNERS = STRUCTURES  # --learner: "channels" (82 unknowns in four problems) or "full" (the paper's 290)
 LEADER0 = (0.0, 0.0, 5.0, 0.0, 10.0, 10.0, 4.0, 0.0)
 FOLLOWER_POSITIONS = ((3.0, 15.0, 0.0), (-15.0, 5.0, 0.0), (-10.0, -5.0, 0.0), (20.0, -10.0, 0.0), (10.0, 5.0, 0.0))
 FOLLOWER_VELOCITY = (0.0, 0.0, 5.0)
+# A second leader manoeuvre that no learning flight saw: another velocity and a yaw rate.
+SECOND_LEADER0 = (0.0, 0.0, 5.0, 0.0, -6.0, 12.0, -3.0, 0.1)
+SECOND_MANOEUVRE_CONTROLLERS = ("single_flight", "single_flight_channels", "oracle")
 # Discount grid of the bias/stability trade-off (oracle, cheap), 0.01 .. 10.
 TRADEOFF_GRID = tuple(np.geomspace(0.01, 10.0, 46).tolist())
-CONTROLLERS = ("learned", "single_flight", "oracle", "regulator")
+CONTROLLERS = ("learned", "single_flight", "single_flight_channels", "oracle", "regulator")
 CONTROLLER_LABELS = {
     "learned": "learned (several episodes)",
-    "single_flight": "learned (one flight)",
+    "single_flight": "learned (one flight, 290 unknowns)",
+    "single_flight_channels": "learned (one flight, four channels)",
     "oracle": "oracle K* (eq. 19)",
     "regulator": "regulator law (9)",
 }
@@ -94,12 +99,14 @@ class Results(NamedTuple):
     gammas: np.ndarray  # [G] learned discounts, gammas[0] = the chosen γ
     oracle: dict  # at the learned discounts: K [5, G, 4, 20], E [5, G, 4, 8] (bias matrices), margin [5, G]
     tradeoff: dict  # on TRADEOFF_GRID: gamma [g], bias_m [5, g], margin [5, g]; gamma_star_eq20 [5]
-    episodes: object  # LearnResult [5, G], several-episode mode
-    single: object  # LearnResult [5, 1], one-flight mode
+    episodes: object  # LearnResult [5, G], several-episode mode (the --learner's structure)
+    single: object  # LearnResult [5, 1], one-flight mode, the paper's 290-unknown problem
+    single_channels: object  # LearnResult [5, 1], one-flight mode, the same flight's data learned as four channels
     single_info: dict  # observer residual at the start, reference subspace bases [5 x [8, r]], rows
-    flights: object  # FlightResult with a leading controller axis [4, ...] in CONTROLLERS order
-    gains: np.ndarray  # [4, 5, 4, 20] the flown gains, in CONTROLLERS order
-    bias: dict  # E [4, 5, 4, 8]: steady-state error matrix of each flown gain
+    flights: object  # FlightResult with a leading controller axis [c, ...] in CONTROLLERS order
+    gains: np.ndarray  # [c, 5, 4, 20] the flown gains, in CONTROLLERS order
+    bias: dict  # E [c, 5, 4, 8]: steady-state error matrix of each flown gain
+    second: object  # FlightResult [3, ...]: SECOND_MANOEUVRE_CONTROLLERS behind the leader SECOND_LEADER0
 
 
 def compute(scenario: Scenario, values, stages) -> Results:
@@ -110,17 +117,25 @@ def compute(scenario: Scenario, values, stages) -> Results:
     key = jax.random.PRNGKey(values["seed"])
     oracle, tradeoff = _oracle(scenario, gammas)
     stages.end("oracle")
-    stages.report(f"learning, several episodes: 5 followers x {values['episodes']} episodes, {gammas.size} discount(s)")
+    stages.report(
+        f"learning, several episodes ({values['learner']}): 5 followers x {values['episodes']} episodes, "
+        f"{gammas.size} discount(s)"
+    )
     episodes = _learn_episodes(scenario, values, gammas, jax.random.fold_in(key, 0))
     stages.end("learn_episodes")
     stages.report(f"learning along one {values['flight_time']:g} s flight (observer warm-up {values['warmup']:g} s)")
-    single, single_info = _learn_single_flight(scenario, values, jax.random.fold_in(key, 1))
+    single, single_channels, single_info = _learn_single_flight(scenario, values, jax.random.fold_in(key, 1))
     stages.end("learn_single_flight")
-    stages.report(f"formation flight, {values['horizon']:g} s, {len(CONTROLLERS)} controllers")
-    gains = np.stack([episodes.K[:, 0], single.K[:, 0], oracle["K"][:, 0], _regulator_gain(scenario, oracle["K"][:, 0])])
+    stages.report(f"formation flight, {values['horizon']:g} s, {len(CONTROLLERS)} controllers, and a second manoeuvre")
+    K_star = oracle["K"][:, 0]
+    gains = np.stack([episodes.K[:, 0], single.K[:, 0], single_channels.K[:, 0], K_star, _regulator_gain(scenario, K_star)])
     flights, E = _fly(scenario, values, gains)
+    second, _ = _fly(scenario, values, gains[[CONTROLLERS.index(c) for c in SECOND_MANOEUVRE_CONTROLLERS]],
+                     leader0=np.asarray(SECOND_LEADER0))  # fmt: skip
     stages.end("flight")
-    return Results(gammas, oracle, tradeoff, episodes, single, single_info, flights, gains, {"E": E})
+    return Results(
+        gammas, oracle, tradeoff, episodes, single, single_channels, single_info, flights, gains, {"E": E}, second
+    )
 
 
 def _oracle(s: Scenario, gammas):
@@ -150,8 +165,10 @@ def _learn_episodes(s: Scenario, values, gammas, key):
 
     from rfjax import tracking
 
-    settings = TRACKING_SETTINGS._replace(episodes=values["episodes"], noise_scale=values["noise"])
-    result, _ = tracking.learn_tracking(s.params, gammas, key=key, Q=s.Q, R=s.R, settings=settings, keep_history=True)
+    settings = default_settings(values["learner"])._replace(episodes=values["episodes"], noise_scale=values["noise"])
+    result, _ = tracking.learn_tracking(
+        s.params, gammas, key=key, Q=s.Q, R=s.R, settings=settings, keep_history=True, structure=values["learner"]
+    )
     return jax.tree.map(np.asarray, result)
 
 
@@ -160,7 +177,9 @@ def _learn_single_flight(s: Scenario, values, key):
 
     From the start of the flight on, the simulator moves ς_i by ς̇_i = A_s ς_i, which is what
     the converged observer does (up to its residual, reported); the observer's transient
-    would otherwise break the Bellman equation (28).
+    would otherwise break the Bellman equation (28). The same flight (same initial states
+    and exploration) is learned twice: as the paper's 290-unknown problem (rank-revealing
+    solver) and as four channels, each of whose two reference states the flight spans.
     """
     import jax
     import jax.numpy as jnp
@@ -168,8 +187,10 @@ def _learn_single_flight(s: Scenario, values, key):
     from rfjax import flight, tracking
     from rfjax.formation import leader_matrices
 
+    leader0 = s.leader0.copy()
+    leader0[7] = values["flight_yaw_rate"]  # the paper's leader never yaws, which leaves the ψ channel's K_s unexcited
     eta, leader = flight.observe(
-        s.graph, s.leader0, np.zeros_like(s.offsets), values["coupling"], DT, steps=int(round(values["warmup"] / DT))
+        s.graph, leader0, np.zeros_like(s.offsets), values["coupling"], DT, steps=int(round(values["warmup"] / DT))
     )
     sigma = np.asarray(eta) + s.offsets  # [5, 8] desired states at the start of the flight
     intervals = max(1, int(round(values["flight_time"] / TRACKING_SETTINGS.interval)))
@@ -177,7 +198,11 @@ def _learn_single_flight(s: Scenario, values, key):
     X0 = np.concatenate([s.x0, sigma], axis=-1)[:, None, :]  # [5, 1 episode, 20]
     result, _ = tracking.learn_tracking(
         s.params, [s.gamma], key=key, Q=s.Q, R=s.R, settings=settings, initial_states=X0,
-        method="svd", keep_history=True, max_iters=values["flight_iters"],
+        method="svd", keep_history=True, max_iters=values["flight_iters"], structure="full",
+    )  # fmt: skip
+    by_channel, _ = tracking.learn_tracking(
+        s.params, [s.gamma], key=key, Q=s.Q, R=s.R, settings=settings, initial_states=X0, keep_history=True,
+        structure="channels",
     )  # fmt: skip
     A_s = np.asarray(leader_matrices(jnp.float64)[0])
     info = {
@@ -185,7 +210,7 @@ def _learn_single_flight(s: Scenario, values, key):
         "reference_subspace": [_krylov_basis(A_s, sigma_i) for sigma_i in sigma],
         "rows": settings.rows,
     }
-    return jax.tree.map(np.asarray, result), info
+    return jax.tree.map(np.asarray, result), jax.tree.map(np.asarray, by_channel), info
 
 
 def _regulator_gain(s: Scenario, K_star):
@@ -196,8 +221,9 @@ def _regulator_gain(s: Scenario, K_star):
     return np.asarray(oracle.regulator_gain(K_star[..., :N_STATE], chi, Lam))
 
 
-def _fly(s: Scenario, values, gains):
-    """Formation flight of every controller ``gains [c, 5, 4, 20]`` from the paper's initial states."""
+def _fly(s: Scenario, values, gains, leader0=None):
+    """Formation flight of every controller ``gains [c, 5, 4, 20]`` from the paper's initial states
+    (behind the paper's leader, or one that starts at ``leader0``)."""
     import jax
 
     from rfjax import flight, oracle
@@ -205,10 +231,11 @@ def _fly(s: Scenario, values, gains):
     record_dt = DT * RECORD_EVERY
     substeps = _substeps(s, gains, values["coupling"], record_dt)
     eta0 = np.zeros_like(s.offsets)  # the observers start knowing nothing of the leader
+    leader0 = s.leader0 if leader0 is None else leader0
 
     def one(K):
         return flight.fly(
-            s.A, s.B, s.C, K, s.graph, s.offsets, s.leader0, s.x0, eta0, values["coupling"], record_dt / substeps,
+            s.A, s.B, s.C, K, s.graph, s.offsets, leader0, s.x0, eta0, values["coupling"], record_dt / substeps,
             records=int(round(values["horizon"] / record_dt)), record_every=substeps,
         )  # fmt: skip
 
@@ -252,8 +279,8 @@ def speed_bias(E, leader0):
 
 
 def position_metrics(flights):
-    """Final and last-5-s RMS distance to the formation slot [m]: ``([4, 5], [4, 5])``."""
-    err = np.linalg.norm(flights.slot_error[..., :3], axis=-1)  # [4, T, 5]
+    """Final and last-5-s RMS distance to the formation slot [m]: ``([c, 5], [c, 5])``."""
+    err = np.linalg.norm(flights.slot_error[..., :3], axis=-1)  # [c, T, 5]
     t = flights.t[0]
     window = t >= t[-1] - RMS_WINDOW - 1e-9
     return err[:, -1], np.sqrt(np.mean(err[:, window] ** 2, axis=1))
@@ -268,7 +295,7 @@ def identifiable_unknowns(r: int, n: int = N_STATE, m: int = N_INPUT) -> int:
 
 
 def predicted_error(E, flights, scenario):
-    """Steady-state error E ς_i at the final time, ς_i the true slot ς_0 + Δ_i: [4, 5, 4]."""
+    """Steady-state error E ς_i at the final time, ς_i the true slot ς_0 + Δ_i: [c, 5, 4]."""
     sigma_true = flights.leader[:, -1][:, None, :] + scenario.offsets[None]
     return np.einsum("cipr,cir->cip", E, sigma_true)
 

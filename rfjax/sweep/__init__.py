@@ -14,6 +14,7 @@ one draw computes), :mod:`.store` (the files on disk: manifest, chunks, resume a
 
 from .config import DEFAULT_GAMMA_GRID as DEFAULT_GAMMA_GRID
 from .config import DEFAULT_GAMMAS as DEFAULT_GAMMAS
+from .config import LEARNER_EPISODES as LEARNER_EPISODES
 from .config import Shape as Shape
 from .config import SweepConfig as SweepConfig
 from .config import log_spaced as log_spaced

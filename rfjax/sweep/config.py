@@ -9,7 +9,9 @@ from typing import NamedTuple
 
 from .._defaults import GAMMA_MAX
 from ..learner import DEFAULT_MAX_ITERS, DEFAULT_TOL
-from ..tracking import PAPER_Q, PAPER_R, TRACKING_SETTINGS
+from ..tracking import PAPER_Q, PAPER_R, STRUCTURES, TRACKING_SETTINGS, default_settings, problem_sizes
+
+LEARNER_EPISODES = {structure: default_settings(structure).episodes for structure in STRUCTURES}
 
 
 def log_spaced(start: float, stop: float, count: int) -> tuple[float, ...]:
@@ -33,6 +35,7 @@ class Shape(NamedTuple):
     intervals: int
     episodes: int
     max_iters: int
+    learner: str = "channels"  # "channels" (four decoupled channels) or "full" (the 290-unknown problem)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,15 +51,28 @@ class SweepConfig:
     dt: float = TRACKING_SETTINGS.dt
     steps_per_interval: int = TRACKING_SETTINGS.steps_per_interval
     intervals: int = TRACKING_SETTINGS.intervals
-    episodes: int = TRACKING_SETTINGS.episodes
+    episodes: int | None = None  # None: the learner's default (LEARNER_EPISODES)
     noise_scale: float = TRACKING_SETTINGS.noise_scale
     max_iters: int = DEFAULT_MAX_ITERS
     tol: float = DEFAULT_TOL
     gamma_max: float = GAMMA_MAX  # γ_c = inf means Hurwitz up to this γ
+    learner: str = "channels"  # structure of the learner: see rfjax.tracking.learn_tracking
+
+    def __post_init__(self):
+        if self.learner not in STRUCTURES:
+            raise ValueError(f"--learner: must be one of {', '.join(STRUCTURES)}, got {self.learner!r}")
+        if self.episodes is None:  # resolved here, so that the fingerprint holds the number used
+            object.__setattr__(self, "episodes", LEARNER_EPISODES[self.learner])
+        rows, need = self.episodes * self.intervals, max(problem_sizes(self.learner))  # rows the largest problem needs
+        if rows < need:
+            raise ValueError(
+                f"--episodes: {self.episodes} episodes of {self.intervals} intervals give {rows} rows for the {need} "
+                f"unknowns of the {self.learner} learner's largest problem; use at least {-(-need // self.intervals)}"
+            )
 
     @property
     def shape(self) -> Shape:
-        return Shape(self.followers, self.steps_per_interval, self.intervals, self.episodes, self.max_iters)
+        return Shape(self.followers, self.steps_per_interval, self.intervals, self.episodes, self.max_iters, self.learner)
 
     def as_dict(self) -> dict:
         out = dataclasses.asdict(self)

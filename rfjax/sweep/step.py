@@ -21,12 +21,13 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .. import oracle
+from ..blocks import learn_blocks
 from ..data import DataSettings
 from ..formation import N_REF
 from ..learner import learn
 from ..rollout import collect_problems
 from ..rotorcraft import N_INPUT, N_STATE, matrices, sample_draws
-from ..tracking import random_initial_states
+from ..tracking import TRACKING_BLOCKS, random_initial_states
 from .config import Shape, SweepConfig
 
 # Leader state ς of the paper scenario (DESIGN §2) that the bias column is evaluated at:
@@ -80,11 +81,15 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
     k_x0, k_noise = jax.random.split(jax.random.fold_in(k_data, draw))
     K0 = jnp.zeros((N_INPUT, n))
     settings = DataSettings(dt, shape.steps_per_interval, shape.intervals, E, noise_scale)
+    blocks = TRACKING_BLOCKS if shape.learner == "channels" else None
     data = collect_problems(
         system.A, system.B, system.C, jnp.broadcast_to(Q, (F, 4, 4)), jnp.broadcast_to(K0, (F, N_INPUT, n)),
-        random_initial_states(k_x0, (F,), E), jnp.broadcast_to(gammas, (F, G)), k_noise, settings,
+        random_initial_states(k_x0, (F,), E), jnp.broadcast_to(gammas, (F, G)), k_noise, settings, blocks=blocks,
     )  # fmt: skip
-    learned = learn(data, R, K0, max_iters=shape.max_iters, tol=tol)
+    if blocks is None:
+        learned = learn(data, R, K0, max_iters=shape.max_iters, tol=tol)
+    else:
+        learned = learn_blocks(data, blocks, R, K0, max_iters=shape.max_iters, tol=tol)
 
     # Per (follower, γ): the model-based oracle and both closed loops.
     Ab, Bb, Cb = A[:, None], B[:, None], C[:, None]

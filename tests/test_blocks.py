@@ -1,0 +1,151 @@
+"""The block (channel) learner: against the model-based oracle, on data it was not tuned for, and its refusals."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+import rfjax
+from rfjax import oracle, rotorcraft
+from rfjax.blocks import check_partition
+from rfjax.data import Block
+from rfjax.learner import Status
+from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_BLOCKS
+
+
+def _block_plant(rng, sizes, inputs):
+    """A random block-diagonal plant: blocks of the given state and input counts, each Hurwitz after a shift."""
+    A = sl.block_diag(*(rng.normal(size=(k, k)) for k in sizes))
+    B = sl.block_diag(*(rng.normal(size=(k, j)) for k, j in zip(sizes, inputs)))
+    A -= (np.max(np.linalg.eigvals(A).real) + 0.5) * np.eye(A.shape[0])
+    states = np.split(np.arange(sum(sizes)), np.cumsum(sizes)[:-1])
+    ins = np.split(np.arange(sum(inputs)), np.cumsum(inputs)[:-1])
+    return A, B, [Block(tuple(s), tuple(u)) for s, u in zip(states, ins)]
+
+
+def _permuted(A, B, blocks, rng):
+    """The same plant with its states and inputs in a random order (blocks need not be contiguous)."""
+    ps, pu = rng.permutation(A.shape[0]), rng.permutation(B.shape[1])
+    where_s, where_u = np.argsort(ps), np.argsort(pu)
+    moved = [Block(tuple(int(where_s[i]) for i in b.states), tuple(int(where_u[i]) for i in b.inputs)) for b in blocks]
+    return A[np.ix_(ps, ps)], B[np.ix_(ps, pu)], moved
+
+
+def test_block_learner_matches_the_oracle_on_random_block_plants():
+    rng = np.random.default_rng(3)
+    A, B, blocks = _permuted(*_block_plant(rng, (3, 2, 3), (1, 1, 2)), rng)
+    Q, R = np.diag(rng.uniform(0.5, 2.0, 8)), np.diag(rng.uniform(0.5, 2.0, 4))
+    result = rfjax.learn_lqr(A, B, Q, R, 0.3, key=jax.random.PRNGKey(0), blocks=blocks, episodes=4)
+    K = rfjax.discounted_lqr(A, B, Q, R, 0.3)[1]
+    assert result.status == Status.CONVERGED
+    assert np.linalg.norm(result.K - K) / np.linalg.norm(K) < 1e-7
+    unknowns = [len(b.states) * (len(b.states) + 1) // 2 + len(b.states) * len(b.inputs) for b in blocks]
+    assert int(result.stats.unknowns) == int(result.stats.rank) == sum(unknowns)
+    assert [int(part.stats.unknowns) for part in result.blocks] == unknowns
+    # Each block's own result is the block of the assembled one; nothing outside the blocks.
+    for block, part in zip(blocks, result.blocks):
+        np.testing.assert_array_equal(np.asarray(result.K)[np.ix_(block.inputs, block.states)], part.K)
+    mask = np.zeros(K.shape, bool)
+    for block in blocks:
+        mask[np.ix_(block.inputs, block.states)] = True
+    assert np.all(np.asarray(result.K)[~mask] == 0)
+    # The value matrix is the oracle's, block diagonal.
+    P = rfjax.discounted_lqr(A, B, Q, R, 0.3)[0]
+    assert np.linalg.norm(result.P - P) / np.linalg.norm(P) < 1e-6
+
+
+def test_a_partition_the_plant_does_not_have_is_never_converged():
+    # The same plant with a coupling between blocks: each block's data no longer satisfy its
+    # own Bellman equation, and the residual shows it.
+    rng = np.random.default_rng(4)
+    A, B, blocks = _block_plant(rng, (3, 3), (1, 1))
+    Q, R = np.eye(6), np.eye(2)
+    for coupling in (1e-4, 1e-2, 0.3):
+        coupled = A.copy()
+        coupled[0, 4] = coupling
+        coupled -= max(0.0, np.max(np.linalg.eigvals(coupled).real) + 0.5) * np.eye(6)
+        result = rfjax.learn_lqr(coupled, B, Q, R, 0.3, key=jax.random.PRNGKey(1), blocks=blocks, episodes=4)
+        K = rfjax.discounted_lqr(coupled, B, Q, R, 0.3)[1]
+        error = np.linalg.norm(result.K - K) / np.linalg.norm(K)
+        assert result.status != Status.CONVERGED, (coupling, error)
+        assert result.stats.error_estimate > 1e-6
+
+
+def test_channel_learner_matches_the_oracle():
+    params = rotorcraft.sample(jax.random.PRNGKey(5), 1, 2)
+    params = jax.tree.map(lambda x: x[0], params)
+    gammas = [0.5, 2.0]
+    channels, data = rfjax.learn_tracking(params, gammas, key=jax.random.PRNGKey(0))
+    A, B, C = rotorcraft.matrices(params)
+    best = oracle.tracking_lqr(A[:, None], B[:, None], C[:, None], PAPER_Q, PAPER_R, jnp.asarray(gammas))
+    assert np.all(channels.status == Status.CONVERGED)
+    assert np.max(oracle.gain_error(channels.K, best.K)) < 1e-6
+    # The channel gain is the whole 20-state problem's optimum: zero where the channels do not meet.
+    mask = np.zeros((4, 20), bool)
+    for block in TRACKING_BLOCKS:
+        mask[np.ix_(block.inputs, block.states)] = True
+    assert np.all(np.asarray(channels.K)[..., ~mask] == 0) and np.max(np.abs(np.asarray(best.K)[..., ~mask])) < 1e-9
+    assert np.all(channels.stats.unknowns == 82) and np.all(channels.stats.rank == 82)
+    assert [int(part.stats.unknowns[0, 0]) for part in channels.blocks] == [27, 27, 14, 14]
+    assert len(data) == 4 and data[0].delta_xx.shape[-1] == 21  # vech of a 6-state channel
+    # Each channel's data hold only its own signals: 4 episodes of 13 intervals.
+    assert data[2].int_xu.shape == (2, 2, 52, 4, 1)
+
+
+def test_one_flight_determines_every_channel_when_the_leader_moves_on_every_axis():
+    # One 60 s flight from K0 = 0 behind a leader that moves in x, y, z and yaw: each channel's two
+    # reference states are spanned (ς_j(t) = ς_j(0) + t ς_{j+4}), so every channel has full rank.
+    params = rotorcraft.paper_followers()
+    params = jax.tree.map(lambda x: x[:2], params)
+    sigma0 = np.array([1.0, -2.0, 5.0, 0.3, 10.0, 8.0, 4.0, 0.1])
+    X0 = np.concatenate([np.zeros((2, 12)), np.broadcast_to(sigma0, (2, 8))], -1)[:, None]
+    settings = rfjax.tracking.CHANNEL_SETTINGS._replace(intervals=600, episodes=1)
+    result, _ = rfjax.learn_tracking(params, [1.0], key=jax.random.PRNGKey(2), settings=settings, initial_states=X0)
+    A, B, C = rotorcraft.matrices(params)
+    best = oracle.tracking_lqr(A, B, C, PAPER_Q, PAPER_R, 1.0)
+    assert np.all(result.status == Status.CONVERGED)
+    assert np.all(result.stats.rank[:, 0] == 82)
+    assert np.max(oracle.gain_error(result.K[:, 0], best.K)) < 1e-5
+    # Without yaw motion the ψ channel's reference part is unexcited: rank 5 of 14 there, and the verdict says so.
+    X0[..., 12 + 3] = X0[..., 12 + 7] = 0.0
+    still, _ = rfjax.learn_tracking(params, [1.0], key=jax.random.PRNGKey(2), settings=settings, initial_states=X0)
+    psi = still.blocks[3]
+    assert np.all(psi.status[:, 0] == Status.RANK_DEFICIENT) and np.all(psi.stats.rank[:, 0] == 5)
+    assert np.all(psi.identifiable[:, 0, 0, :2]) and not np.any(psi.identifiable[:, 0, 0, 2:])  # [ψ, ψ̇ | ς_ψ, ς_ψ̇]
+    assert np.all(still.status[:, 0] == Status.RANK_DEFICIENT)
+    assert all(np.all(part.status[:, 0] == Status.CONVERGED) for part in still.blocks[:3])
+
+
+def test_tracking_channels_are_the_rotorcraft_axes():
+    assert [b.states for b in TRACKING_BLOCKS] == [(0, 1, 2, 3, 12, 16), (4, 5, 6, 7, 13, 17), (8, 9, 14, 18),
+                                                   (10, 11, 15, 19)]  # fmt: skip
+    assert [b.inputs for b in TRACKING_BLOCKS] == [(0,), (1,), (2,), (3,)]
+    check_partition(TRACKING_BLOCKS, 20, 4, 4)
+
+
+def test_coupling_weights_and_gains_are_refused_by_name():
+    rng = np.random.default_rng(0)
+    A, B, blocks = _block_plant(rng, (2, 2), (1, 1))
+    key = jax.random.PRNGKey(0)
+    Q = np.eye(4)
+    Q[1, 2] = Q[2, 1] = 0.1
+    with pytest.raises(ValueError, match=r"Q\[1, 2\].*couples block 0 and block 1"):
+        rfjax.learn_lqr(A, B, Q, np.eye(2), 0.3, key=key, blocks=blocks)
+    with pytest.raises(ValueError, match=r"R\[0, 1\]"):
+        rfjax.learn_lqr(A, B, np.eye(4), np.array([[1.0, 0.2], [0.2, 1.0]]), 0.3, key=key, blocks=blocks)
+    K0 = np.zeros((2, 4))
+    K0[0, 3] = 0.1
+    with pytest.raises(ValueError, match=r"K0\[0, 3\]"):
+        rfjax.learn_lqr(A, B, np.eye(4), np.eye(2), 0.3, key=key, blocks=blocks, K0=K0)
+    with pytest.raises(ValueError, match=r"blocks: the states .*indices \[3\] in no block"):
+        rfjax.learn_lqr(A, B, np.eye(4), np.eye(2), 0.3, key=key, blocks=[((0, 1), (0,)), ((2,), (1,))])
+    with pytest.raises(ValueError, match=r"indices \[1\] in more than one block"):
+        rfjax.learn_lqr(A, B, np.eye(4), np.eye(2), 0.3, key=key, blocks=[((0, 1), (0, 1)), ((2, 3), (1,))])
+    with pytest.raises(ValueError, match=r"blocks\[1\]: a block needs at least one state and one input"):
+        rfjax.learn_lqr(A, B, np.eye(4), np.eye(2), 0.3, key=key, blocks=[((0, 1, 2, 3), (0, 1)), ((), ())])
+    params = rotorcraft.paper_followers()
+    with pytest.raises(ValueError, match=r"R\[0, 1\].*structure='full'"):
+        rfjax.learn_tracking(params, [1.0], key=key, R=np.eye(4) + 0.1 * (np.eye(4, k=1) + np.eye(4, k=-1)))
+    with pytest.raises(ValueError, match=r"structure: must be one of"):
+        rfjax.learn_tracking(params, [1.0], key=key, structure="diagonal")
