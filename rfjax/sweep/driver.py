@@ -28,6 +28,16 @@ def run(plan: Plan, *, chunk: int, progress: bool = True, devices=None, heartbea
     after each chunk (with its compute time).
     """
     _checks.require_x64()
+    open_directory(plan)
+    bar = Progress("sweep", len(plan.draws), "draws", done=len(plan.done), enabled=progress)
+    return compute(plan, plan.todo, bar, chunk=chunk, devices=devices, heartbeat=heartbeat)
+
+
+def open_directory(plan: Plan) -> None:
+    """Make ``plan.out`` ready for chunks: the manifest, no stray temporary files, no damaged chunks.
+
+    Called once per sweep, before any chunk is written (in a multi-process sweep, by one process).
+    """
     out = plan.out
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / MANIFEST, plan.manifest)
@@ -37,8 +47,13 @@ def run(plan: Plan, *, chunk: int, progress: bool = True, devices=None, heartbea
         print(f"sweep: {path}: damaged chunk file ({reason}); removed, its draws are computed again",
               file=sys.stderr, flush=True)  # fmt: skip
         path.unlink(missing_ok=True)
+
+
+def compute(plan: Plan, todo: np.ndarray, bar: Progress, *, chunk: int, devices=None, heartbeat=None) -> dict:
+    """Compute the draws ``todo`` (ascending) of ``plan`` into chunk files of ``chunk`` draws; see :func:`run`."""
+    out = plan.out
     timings = {"devices": 0, "compile_seconds": 0.0, "compute_seconds": 0.0, "draws_computed": 0}
-    if plan.todo.size == 0:
+    if todo.size == 0:
         return timings
     devices = tuple(jax.local_devices() if devices is None else devices)
     t = time.perf_counter()
@@ -46,13 +61,12 @@ def run(plan: Plan, *, chunk: int, progress: bool = True, devices=None, heartbea
     width = len(devices)
     shared = _shared_arguments(plan.config)
     timings.update(devices=width, compile_seconds=time.perf_counter() - t)
-    done = len(plan.done)
-    bar = Progress("sweep", len(plan.draws), "draws", done=done, enabled=progress)
+    done = bar.done
     bar.update(done)
     beat = heartbeat or (lambda seconds: None)
     beat(0.0)
-    for start in range(0, plan.todo.size, chunk):
-        draws = plan.todo[start : start + chunk]
+    for start in range(0, todo.size, chunk):
+        draws = todo[start : start + chunk]
         padded = np.concatenate([draws, np.full(-draws.size % width, draws[-1])])
         t = time.perf_counter()
         calls = [compiled(jax.device_put(group, sharding), *shared) for group in padded.reshape(-1, width)]
