@@ -10,7 +10,9 @@ Writes OUT/results.csv (one row per draw, follower and γ), OUT/summary.json and
 plots; OUT/chunks/ holds one file per finished chunk, so --resume after a kill, even
 SIGKILL, continues where it stopped with identical final results. --shard I/N computes
 only the I-th of N contiguous slices of the draws (one per host); --merge DIR1,DIR2,...
-then gathers the slices into --out. Options come from flags or --config FILE.toml.
+then gathers the slices into --out. --distributed runs one sweep on every process of a
+jax.distributed job (srun, mpirun, or --coordinator/--num-processes/--process-id), all
+writing into the shared --out; process 0 merges. Options come from flags or --config FILE.toml.
 
 examples:
   rfjax sweep                                   # the default study into runs/gamma-study
@@ -18,6 +20,7 @@ examples:
   rfjax sweep --resume --out runs/gamma-study   # continue after a kill
   rfjax sweep --shard 0/2 --out runs/part0      # host 0 of 2 (host 1: --shard 1/2)
   rfjax sweep --merge runs/part0,runs/part1 --out runs/gamma-study
+  srun rfjax sweep --distributed --out /shared/runs/study   # every process of a SLURM job
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import numpy as np
 from rfjax import sweep
 from rfjax._checks import positive_int
 from rfjax.rotorcraft import CONFIG_NAMES
+from rfjax.sweep import distributed as sweep_distributed
 
 from ._options import (
     Option,
@@ -72,6 +76,17 @@ def _directories(flag: str, value) -> list[str]:
     return [item.strip() for item in items]
 
 
+def _address(flag: str, value) -> str:
+    host, _, port = str(value).rpartition(":")
+    if value and not (isinstance(value, str) and host and port.isdigit() and 0 < int(port) < 65536):
+        raise UsageError(f"{flag}: must be HOST:PORT (the address of process 0, e.g. node01:8476), got {value!r}")
+    return value
+
+
+def _optional_count(flag: str, value) -> int | None:
+    return None if value is None else nonnegative_int(flag, value)
+
+
 def _text(flag: str, value) -> str:
     if not isinstance(value, str):
         raise UsageError(f"{flag}: must be a string, got {value!r}")
@@ -88,6 +103,10 @@ OPTIONS = [
     Option("resume", bool, False, "continue the sweep in --out (a fresh one if there is none)"),
     Option("shard", str, "0/1", "compute only slice I of N of the draws (multi-host runs)", _shard),
     Option("merge", str, "", "gather these comma-separated sweep directories into --out, compute nothing", _directories),
+    Option("distributed", bool, False, "one sweep over every process of a jax.distributed job, sharing --out"),
+    Option("coordinator", str, "", "with --distributed and no launcher: HOST:PORT of process 0", _address),
+    Option("num_processes", int, None, "with --distributed and no launcher: the number of processes", _optional_count),
+    Option("process_id", int, None, "with --distributed and no launcher: this process's index, 0 .. N-1", _optional_count),
     Option("q_weight", float, DEFAULTS.q_weight, "output-error weight, Q = q_weight * I4", positive_float),
     Option("r_weight", float, DEFAULTS.r_weight, "input weight, R = r_weight * I4", positive_float),
     Option("dt", float, DEFAULTS.dt, "RK4 step of the data collection [s]", positive_float),
@@ -126,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     values = resolve(args, OPTIONS)
     config = sweep_config(values)
     out = Path(values["out"])
+    cluster = _cluster(values)
     if values["merge"]:
         summary = _guard(lambda: sweep.finish(values["merge"], out, extra_files=plot_all))
         _report(summary, out)
@@ -133,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
     shard = values["shard"]
     plan = _guard(lambda: sweep.prepare(out, config, resume=values["resume"], shard=shard))
     _start_jax(values["cpu_devices"], values["compile_cache"])
+    if cluster is not None:
+        return _run_distributed(plan, values, cluster)
     t0 = time.perf_counter()
     watchdog = Watchdog(values["stall_timeout"], restart_resuming if args.own_process else warn_stalled)
     timings = sweep.run(plan, chunk=values["chunk"], progress=not values["quiet"], heartbeat=watchdog.beat)
@@ -151,6 +173,64 @@ def run(args: argparse.Namespace) -> int:
     summary = _guard(lambda: sweep.finish([out], out, extra_files=plot_all))
     _report(summary, out)
     return 0
+
+
+def _cluster(values: dict) -> dict | None:
+    """The arguments of jax.distributed.initialize for --distributed (None without it); checked before any work."""
+    given = {k: values[k] for k in ("coordinator", "num_processes", "process_id") if values[k] not in ("", None)}
+    if not values["distributed"]:
+        if given:
+            raise UsageError(f"{flag(next(iter(given)))}: only with --distributed")
+        return None
+    for name, why in (("merge", "a distributed sweep merges by itself"), ("shard", "the processes share the draws")):
+        if values[name] not in ("", [], (0, 1)):
+            raise UsageError(f"{flag(name)}: not with --distributed ({why})")
+    found = sweep_distributed.launcher()
+    missing = [flag(k) for k in ("coordinator", "num_processes", "process_id") if k not in given]
+    if found is None and missing:
+        raise UsageError(
+            f"--distributed: no cluster launcher detected (SLURM, Open MPI, Kubernetes) and {', '.join(missing)} "
+            "not given; start every process with srun or mpirun, or give each one "
+            "--coordinator HOST:PORT --num-processes N --process-id I"
+        )
+    if "num_processes" in given and values["num_processes"] < 1:
+        raise UsageError(f"--num-processes: must be an integer >= 1, got {values['num_processes']}")
+    if "process_id" in given and "num_processes" in given and values["process_id"] >= values["num_processes"]:
+        raise UsageError(
+            f"--process-id: must be below --num-processes ({values['num_processes']}), got {values['process_id']}"
+        )
+    return {"coordinator_address": given.pop("coordinator", None), **given}
+
+
+def _run_distributed(plan, values: dict, cluster: dict) -> int:
+    """Join the job, compute this process's share into the shared --out; process 0 merges once all are done."""
+    import jax
+
+    if not jax.distributed.is_initialized():
+        try:
+            jax.distributed.initialize(**cluster)
+        except (RuntimeError, ValueError) as err:  # jaxlib's errors derive from RuntimeError
+            raise UsageError(f"--distributed: cannot join the job ({err})") from None
+    # Restarting one process would end the whole job: the watchdog only warns here.
+    watchdog = Watchdog(values["stall_timeout"], warn_stalled)
+    sessions = _guard(lambda: sweep_distributed.run(plan, chunk=values["chunk"], progress=not values["quiet"],
+                                                    heartbeat=watchdog.beat))  # fmt: skip
+    watchdog.stop()
+    index, count = jax.process_index(), jax.process_count()
+    try:
+        if index != 0:
+            mine = sessions[index]["draws_computed"]
+            print(f"process {index} of {count}: {mine} draws computed into {plan.out}; process 0 writes the results")
+            return 0
+        for session in sessions:
+            if session["draws_computed"]:
+                sweep.record_session(plan.out, session)
+        summary = _guard(lambda: sweep.finish([plan.out], plan.out, extra_files=plot_all))
+        _report(summary, plan.out)
+        return 0
+    finally:
+        # The others wait for the merge here, not in jax's shutdown, whose barrier times out after 5 min.
+        sweep_distributed.barrier("merged")
 
 
 class Watchdog:
