@@ -3,8 +3,8 @@ single-process results byte for byte, after a SIGKILL too; and the options that 
 
 Cost: one compile of the sweep's step in this process (its persistent cache serves process 0
 of each job; process 1 compiles anew each time, as jax writes the cache from process 0 only),
-two two-process jobs and a one-process job. Every sweep here is 4 draws x 2 followers x 2 γ, one
-draw per chunk.
+two two-process jobs and a one-process job (and one that stops before compiling). Every sweep here
+is 4 draws x 2 followers x 2 γ, one draw per chunk.
 """
 
 from __future__ import annotations
@@ -65,13 +65,18 @@ def free_port() -> int:
 
 
 def start_job(out, cache, *extra, processes: int = 2) -> list[subprocess.Popen]:
-    """``processes`` fresh interpreters (never forked from this one) running ``rfjax sweep --distributed``."""
+    """``processes`` fresh interpreters (never forked from this one) running ``rfjax sweep --distributed``
+    into ``out`` (or process i into ``out[i]``)."""
     env = {k: v for k, v in os.environ.items() if k not in LAUNCHERS} | {"PYTHONPATH": str(ROOT)}
     address = f"localhost:{free_port()}"
-    command = [sys.executable, "-m", "rfjax", "sweep", *SMALL, "--out", str(out), "--compile-cache", cache, *extra]
+    outs = out if isinstance(out, list) else [out] * processes
+    command = [sys.executable, "-m", "rfjax", "sweep", *SMALL, "--compile-cache", cache, *extra]
     command += ["--distributed", "--coordinator", address, "--num-processes", str(processes)]
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
-    return [subprocess.Popen([*command, "--process-id", str(i)], env=env, cwd=ROOT, **pipes) for i in range(processes)]
+    return [
+        subprocess.Popen([*command, "--out", str(outs[i]), "--process-id", str(i)], env=env, cwd=ROOT, **pipes)
+        for i in range(processes)
+    ]
 
 
 def wait_job(procs, timeout=JOB_TIMEOUT) -> list[tuple[int, str]]:
@@ -131,6 +136,15 @@ def test_sigkill_then_resume(reference, tmp_path, cache):
     assert not list((out / sweep.CHUNKS).glob(".tmp-*"))
     sessions = json.loads((out / sweep.SUMMARY).read_text())["timings"]["sessions"]
     assert sum(s["draws_computed"] for s in sessions) == 4 - len(finished)
+
+
+def test_processes_that_see_other_directories_stop_before_any_chunk(tmp_path, cache):
+    """Process 1 does not see the manifest of process 0 (here another --out, as on a disk that is
+    not shared): both exit 2, naming the fault, before anything is compiled."""
+    outs = [tmp_path / "zero", tmp_path / "one"]
+    for code, err in wait_job(start_job(outs, cache)):
+        assert code == 2 and "--out: processes [1] do not see the manifest" in err, err[-3000:]
+    assert not (outs[0] / sweep.CHUNKS).exists() and not outs[1].exists()
 
 
 def test_shares_cover_the_draws_once():
