@@ -11,8 +11,8 @@ of the draws still to do, by its index, and writes its chunks as a single proces
 
 A draw's results depend only on the seed and its index, and the manifest not at all on the
 process count, so the final files equal a single-process run's, and a job that died (in a
-``jax.distributed`` job, one process dying ends the others) is finished by ``--resume`` on
-any number of processes, or on one.
+``jax.distributed`` job, one process dying ends the others) is finished by preparing the
+directory again with ``resume=True``, on any number of processes, or in a single one.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def launcher() -> str | None:
     """
     try:
         from jax._src.clusters import ClusterEnv
-    except ImportError:  # moved in another jax release: let initialize() decide
+    except ImportError:  # moved in another jax release: nothing detected, a coordinator must be given
         return None
     for env in ClusterEnv._cluster_types:
         if not env.opt_in_only_method and env.is_env_present():
