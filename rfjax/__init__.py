@@ -17,6 +17,8 @@ from . import flight as flight
 from . import formation as formation
 from . import learner as learner
 from . import oracle as oracle
+from . import output_regulation as output_regulation
+from . import regulator as regulator
 from . import rollout as rollout
 from . import rotorcraft as rotorcraft
 from . import tracking as tracking
@@ -41,6 +43,10 @@ from .oracle import discounted_lqr as discounted_lqr
 from .oracle import discounted_lqr_checked as discounted_lqr_checked
 from .oracle import tracking_lqr as tracking_lqr
 from .oracle import tracking_system as tracking_system
+from .output_regulation import learn_output_regulator as learn_output_regulator
+from .regulator import RegulatorResult as RegulatorResult
+from .regulator import RegulatorStats as RegulatorStats
+from .regulator import learn_regulator as learn_regulator
 from .rollout import collect as collect
 from .tracking import learn_tracking as learn_tracking
 

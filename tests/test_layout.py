@@ -62,25 +62,27 @@ def test_a_fresh_interpreter_importing_the_library_loads_no_command_line():
 
 
 MODEL_SIDE = ("rfjax.rollout", "rfjax.oracle", "rfjax.rotorcraft", "rfjax.formation", "rfjax.flight", "rfjax.lqr",
-              "rfjax.tracking")  # fmt: skip
+              "rfjax.tracking", "rfjax.output_regulation")  # fmt: skip
 
 
-def test_the_learner_sees_only_data():
-    """rfjax.learner's import closure, in a fresh interpreter: the data contract, never the simulator or the model.
+@pytest.mark.parametrize("module", ["learner", "regulator"])
+def test_the_learner_sees_only_data(module):
+    """The import closure of rfjax.learner and of rfjax.regulator, in a fresh interpreter: the data contract,
+    never the simulator or the model.
 
     The package's ``__init__`` (which re-exports everything) is bypassed by a bare package
-    module, so only what ``rfjax.learner`` itself pulls in gets loaded.
+    module, so only what the module itself pulls in gets loaded.
     """
     code = (
         "import sys, types\n"
         f"package = types.ModuleType('rfjax'); package.__path__ = [{str(PACKAGE)!r}]; sys.modules['rfjax'] = package\n"
-        "import rfjax.learner\n"
+        f"import rfjax.{module}\n"
         "print(*sorted(m for m in sys.modules if m.startswith('rfjax')))"
     )
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert "rfjax.learner" in loaded and "rfjax.data" in loaded
+    assert f"rfjax.{module}" in loaded and "rfjax.data" in loaded
     assert [m for m in loaded if m in MODEL_SIDE] == []
-    assert not [m for m in _imports(PACKAGE / "learner.py") if m.startswith(MODEL_SIDE)]
+    assert not [m for m in _imports(PACKAGE / f"{module}.py") if m.startswith(MODEL_SIDE)]
     # ... and the simulator imports the same contract, not the learner.
     assert "rfjax.data" in _imports(PACKAGE / "rollout.py")
     assert not [m for m in _imports(PACKAGE / "rollout.py") if m.startswith("rfjax.learner")]

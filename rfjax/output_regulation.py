@@ -1,0 +1,116 @@
+"""Learning the rotorcraft followers' output regulators (eqs. 8-9) from their own data (DESIGN §7).
+
+The front door of :mod:`rfjax.regulator`, as :mod:`rfjax.tracking` is the learner's: it
+plays the simulator (which knows the model and uses it only to fly the episodes) and
+then hands the data, with the known output maps C and C_s, to the model-free learner.
+Each episode of the augmented system z = [x; ς] is recorded at two discount factors from
+the same trajectory: γ_start > 0 (to learn a stabilising start from K = 0) and 0.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from .data import BellmanData, DataSettings
+from .formation import N_REF, leader_matrices
+from .learner import DEFAULT_ACCURACY, DEFAULT_MAX_ITERS, DEFAULT_TOL
+from .lqr import check_measurement_noise, exploration_spec
+from .oracle import tracking_system
+from .regulator import RegulatorResult, learn_regulator
+from .rollout import collect_problems
+from .rotorcraft import N_INPUT, N_STATE, RotorcraftParams, matrices, validate
+from .tracking import PAPER_Q, PAPER_R, TRACKING_SETTINGS, random_initial_states
+
+GAMMA_START = 1.0  # [1/s] the start's discount: below every follower's γ_c (≥ 4.55 in the default study)
+# RK4 steps of 1.25 ms (intervals of 0.1 s, 30 episodes of 13): the Sylvester fits amplify the data's
+# RK4 error, which falls like dt⁴; at the tracking learner's 5 ms, Π was off by up to 3e-5 (DESIGN §7).
+REGULATOR_SETTINGS = TRACKING_SETTINGS._replace(dt=0.00125, steps_per_interval=80)
+
+
+def collect_regulator(
+    params: RotorcraftParams,
+    Q,
+    *,
+    key,
+    gamma_start=GAMMA_START,
+    settings: DataSettings = REGULATOR_SETTINGS,
+    initial_states=None,
+    exploration=None,
+    measurement_noise=None,
+) -> BellmanData:
+    """Fly every follower of ``params`` (batch ``[...]``) and record eq. (28)'s data at γ = [γ_start, 0].
+
+    The episodes, exploration and seeding are those of :func:`rfjax.tracking.collect_tracking`
+    (behaviour policy u = ν, random x(0) and ς(0) per episode). Returns BellmanData of
+    z = [x; ς] with batch ``[...]`` and G = 2.
+    """
+    _checks.require_x64()
+    validate(params)
+    gamma_start = _checks.positive_number("gamma_start", gamma_start, allow_none=False)
+    Q = _checks.as_float_array("Q", Q, 2)
+    _checks.square("Q", Q, 4)
+    _checks.positive_semidefinite("Q", Q, strict=False)
+    n = N_STATE + N_REF
+    spec, rms, _ = exploration_spec(exploration, N_INPUT, None)
+    if rms is not None:
+        settings = settings._replace(noise_scale=rms)
+    noise = check_measurement_noise(measurement_noise, n, N_INPUT, 4)
+    batch = tuple(params.batch_shape)
+    size = int(np.prod(batch, dtype=int))
+    system = tracking_system(*matrices(params), jnp.asarray(Q))
+    k_x0, k_noise = jax.random.split(key)
+    if initial_states is None:
+        initial_states = random_initial_states(k_x0, batch, settings.episodes)
+    X0 = jnp.broadcast_to(jnp.asarray(initial_states), batch + (settings.episodes, n))
+
+    def flat(x, tail):
+        return jnp.broadcast_to(x, batch + tail).reshape((size,) + tail)
+
+    data = collect_problems(
+        flat(system.A, (n, n)), flat(system.B, (n, N_INPUT)), flat(system.C, (4, n)), flat(jnp.asarray(Q), (4, 4)),
+        jnp.zeros((size, N_INPUT, n)), flat(X0, (settings.episodes, n)),
+        jnp.tile(jnp.asarray([gamma_start, 0.0]), (size, 1)),
+        k_noise, settings, exploration=spec, noise=noise,
+    )  # fmt: skip
+    return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)
+
+
+def learn_output_regulator(
+    params: RotorcraftParams,
+    *,
+    key,
+    Q=PAPER_Q,
+    R=PAPER_R,
+    gamma_start=GAMMA_START,
+    settings: DataSettings = REGULATOR_SETTINGS,
+    K0=None,
+    initial_states=None,
+    exploration=None,
+    measurement_noise=None,
+    max_iters: int = DEFAULT_MAX_ITERS,
+    tol=DEFAULT_TOL,
+    accuracy=DEFAULT_ACCURACY,
+) -> tuple[RegulatorResult, BellmanData]:
+    """Every follower's learned regulator: K_f [4, 12], Π [12, 8], Γ [4, 8] and the law (9) as ``result.K [4, 20]``.
+
+    ``params`` has batch ``[...]``, and so has the result. ``K0 [..., 4, 12]``: a
+    stabilising start (e.g. the K_f part of a gain learned by
+    :func:`rfjax.tracking.learn_tracking`); by default it is learned from the same data
+    at ``gamma_start``. Returns the result and the data it was learned from.
+    """
+    R = _checks.as_float_array("R", R, 2)
+    _checks.square("R", R, 4)
+    _checks.positive_semidefinite("R", R, strict=True)
+    data = collect_regulator(
+        params, Q, key=key, gamma_start=gamma_start, settings=settings, initial_states=initial_states,
+        exploration=exploration, measurement_noise=measurement_noise,
+    )  # fmt: skip
+    C = matrices(params)[2]
+    C_s = leader_matrices(jnp.float64)[1]
+    result = learn_regulator(
+        data, C, C_s, jnp.asarray(Q), jnp.asarray(R), K0, max_iters=max_iters, tol=tol, accuracy=accuracy
+    )
+    return result, data
