@@ -84,7 +84,7 @@ def test_paper_followers_match_the_model_based_regulator(paper):
     assert np.max(errors[:, 1]) < 1e-6  # Π (≤ 1.1e-7)
     assert np.max(errors[:, 2]) < 1e-6  # Γ (≤ 1.1e-8)
     assert np.max(errors[:, 3]) < 1e-6  # steady-state error [m] at the leader's 14.7 m/s
-    # The verdict's estimate tracks the error it describes (on 250 random followers it was 0.7 to 30 times the truth).
+    # The verdict's estimate tracks the error it describes (on 250 random followers it was 0.7 to 12 times the truth).
     true = np.maximum(errors[:, 1], errors[:, 2])
     assert np.all(result.stats.error_estimate > 0.3 * true) and np.all(result.stats.error_estimate < 30 * true)
     assert np.all(result.stats.sylvester_rank == 96) and np.all(result.stats.regulator_rank == 96)
