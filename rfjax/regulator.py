@@ -336,16 +336,19 @@ def learn_regulator(
         raise ValueError(
             f"data.gamma: the regulator needs undiscounted data, a discount factor 0 for every problem; got {gamma}"
         )
-    C = jnp.asarray(C, jnp.float64)
-    C_s = jnp.asarray(C_s, jnp.float64)
-    n, r = C.shape[-1], C_s.shape[-1]
+    C, C_s, Q, R = (jnp.asarray(x, jnp.float64) for x in (C, C_s, Q, R))
+    n, r, p = C.shape[-1], C_s.shape[-1], C.shape[-2]
     if data.int_xu.shape[-2] != n + r or C_s.shape[-2] != C.shape[-2]:
         raise ValueError(
             f"C, C_s: the data's state has {data.int_xu.shape[-2]} coordinates, C {C.shape} and C_s {C_s.shape} "
             f"need [p, n] and [p, r] with n + r = {data.int_xu.shape[-2]}"
         )
-    if np.any(np.linalg.matrix_rank(np.asarray(C)) < C.shape[-2]):
+    if np.any(np.linalg.matrix_rank(np.asarray(C)) < p):
         raise ValueError(f"C: must have full row rank (independent outputs), got {np.asarray(C)}")
+    if Q.shape[-2:] != (p, p):
+        raise ValueError(f"Q: must be [p, p] = [{p}, {p}] (it weighs the output error), got shape {Q.shape}")
+    if R.ndim < 2 or R.shape[-1] != R.shape[-2] or R.shape[-1] != data.int_xu.shape[-1]:
+        raise ValueError(f"R: must be [..., m, m] with m = {data.int_xu.shape[-1]} inputs, got shape {R.shape}")
     start_index = None
     if K0 is None:
         positive = np.flatnonzero(np.all(gamma.reshape(-1, gamma.shape[-1]) > 0.0, axis=0))
@@ -353,9 +356,8 @@ def learn_regulator(
             raise ValueError("K0: not given, and the data hold no discount factor > 0 to learn a stabilising start from")
         start_index = int(positive[0])
         K0 = jnp.zeros(R.shape[-1:] + (n,))
-    if jnp.shape(K0)[-2:] != (jnp.shape(R)[-1], n):
-        raise ValueError(f"K0: must be [..., m, n] = [..., {jnp.shape(R)[-1]}, {n}], got {jnp.shape(K0)}")
-    C, C_s, Q, R = (jnp.asarray(x, jnp.float64) for x in (C, C_s, Q, R))
+    if jnp.shape(K0)[-2:] != (R.shape[-1], n):
+        raise ValueError(f"K0: must be [..., m, n] = [..., {R.shape[-1]}, {n}], got {jnp.shape(K0)}")
     x_data = follower_data(data, C, Q)
     axis = len(batch)
     options = dict(max_iters=max_iters, tol=tol, accuracy=accuracy)

@@ -193,6 +193,10 @@ def test_bad_arguments_name_themselves(paper):
         learn_regulator(data, C[..., :10], C_S, Q, R)
     with pytest.raises(ValueError, match="K0"):
         learn_regulator(data, C, C_S, Q, R, jnp.zeros((4, 20)))
+    with pytest.raises(ValueError, match="Q:"):
+        learn_regulator(data, C, C_S, np.eye(12), R)
+    with pytest.raises(ValueError, match="R:"):
+        learn_regulator(data, C, C_S, Q, np.eye(3))
     undiscounted_only = data._replace(gamma=jnp.zeros_like(data.gamma))
     with pytest.raises(ValueError, match="K0"):
         learn_regulator(undiscounted_only, C, C_S, Q, R)
