@@ -46,6 +46,16 @@ def _structure(structure: str) -> str:
     return structure
 
 
+def _gammas(gammas, allow_zero: bool):
+    """A 1-D grid of discount factors: > 0 to learn a tracker (at γ = 0 the leader's part of D is unbounded), ≥ 0
+    to record data."""
+    gammas = _checks.as_float_array("gammas", gammas, 1)
+    if gammas.ndim != 1 or np.any(gammas < 0) or (not allow_zero and np.any(gammas == 0)):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"gammas: must be a 1-D list of discount factors {bound}, got {gammas}")
+    return gammas
+
+
 def _channel_blocks() -> tuple[Block, ...]:
     """The four channels of X = [x; ς]: channel j (x, y, z, ψ) has its plant states, the reference's
     position and rate of axis j (ς_j and ς_{j+4}), input j and output error j."""
@@ -91,7 +101,7 @@ def collect_tracking(
 ):
     """Simulate every follower of ``params`` (batch ``[...]``) and record eq. (28)'s data.
 
-    ``Q [4, 4]`` weighs the output error, ``gammas [G]`` are the discount factors that
+    ``Q [4, 4]`` weighs the output error, ``gammas [G]`` (≥ 0) are the discount factors that
     share the trajectory. Follower ``i`` of the flattened batch draws its exploration
     from ``fold_in(key, i)``. ``exploration`` and ``measurement_noise`` as for
     :func:`rfjax.learn_lqr` (an exploration amplitude overrides ``settings.noise_scale``).
@@ -104,9 +114,7 @@ def collect_tracking(
     _checks.require_x64()
     validate(params)
     structure = _structure(structure)
-    gammas = _checks.as_float_array("gammas", gammas, 1)
-    if gammas.ndim != 1 or np.any(gammas <= 0):
-        raise ValueError(f"gammas: must be a 1-D list of discount factors > 0, got {gammas}")
+    gammas = _gammas(gammas, allow_zero=True)
     Q = _checks.as_float_array("Q", Q, 2)
     _checks.square("Q", Q, 4)
     _checks.positive_semidefinite("Q", Q, strict=False)
@@ -184,6 +192,7 @@ def learn_tracking(
     for the channels).
     """
     structure = _structure(structure)
+    _gammas(gammas, allow_zero=False)
     R = _checks.as_float_array("R", R, 2)
     _checks.square("R", R, 4)
     _checks.positive_semidefinite("R", R, strict=True)

@@ -62,10 +62,14 @@ def test_a_fresh_interpreter_importing_the_library_loads_no_command_line():
 
 
 MODEL_SIDE = ("rfjax.rollout", "rfjax.oracle", "rfjax.rotorcraft", "rfjax.formation", "rfjax.flight", "rfjax.lqr",
-              "rfjax.tracking")  # fmt: skip
+              "rfjax.tracking", "rfjax.output_regulation")  # fmt: skip
 
 
-MODEL_FREE = ("rfjax.learner", "rfjax.blocks")  # what learns from data: the data contract and one another only
+MODEL_FREE = (
+    "rfjax.learner",
+    "rfjax.blocks",
+    "rfjax.regulator",
+)  # what learns from data: the data contract and one another only
 
 
 @pytest.mark.parametrize("module", MODEL_FREE)
