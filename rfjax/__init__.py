@@ -11,6 +11,7 @@ before the first computation too (one BLAS thread, a larger XLA pool: see ``rfja
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import certificate as certificate
 from . import channels as channels
 from . import data as data
 from . import flight as flight
@@ -21,6 +22,11 @@ from . import rollout as rollout
 from . import rotorcraft as rotorcraft
 from . import tracking as tracking
 from ._host import configure_threads as configure_threads
+from .certificate import Certificate as Certificate
+from .certificate import Verdict as Verdict
+from .certificate import certify as certify
+from .certificate import gamma_critical_from_data as gamma_critical_from_data
+from .certificate import rediscount as rediscount
 from .data import BellmanData as BellmanData
 from .data import DataSettings as DataSettings
 from .data import MeasurementNoise as MeasurementNoise

@@ -86,6 +86,20 @@ def test_the_learner_sees_only_data():
     assert not [m for m in _imports(PACKAGE / "rollout.py") if m.startswith("rfjax.learner")]
 
 
+def test_the_certificate_sees_only_data():
+    """rfjax.certificate, like the learner, loads the data contract and the learner, never the simulator or the model."""
+    code = (
+        "import sys, types\n"
+        f"package = types.ModuleType('rfjax'); package.__path__ = [{str(PACKAGE)!r}]; sys.modules['rfjax'] = package\n"
+        "import rfjax.certificate\n"
+        "print(*sorted(m for m in sys.modules if m.startswith('rfjax')))"
+    )
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert {"rfjax.certificate", "rfjax.data", "rfjax.learner"} <= set(loaded)
+    assert [m for m in loaded if m in MODEL_SIDE] == []
+    assert not [m for m in _imports(PACKAGE / "certificate.py") if m.startswith(MODEL_SIDE)]
+
+
 def test_no_library_module_names_the_command_line():
     """Not even in a function-level import: the library does not know it has a command line."""
     for path in LIBRARY:

@@ -1,0 +1,166 @@
+"""The certificate from data against the true closed loop's eigenvalues, and γ_c from data against the oracle."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rfjax import oracle, rotorcraft
+from rfjax.certificate import CertificateStatus, Verdict, certify, gamma_critical_from_data, rediscount
+from rfjax.data import DataSettings
+from rfjax.learner import Status, learn
+from rfjax.rollout import collect_problems
+from rfjax.tracking import PAPER_Q, PAPER_R, learn_tracking
+
+SETTINGS = DataSettings(dt=0.01, steps_per_interval=10, intervals=20, episodes=6, noise_scale=1.0)
+
+
+def _random_problems(seed: int, count: int = 3, n: int = 4, m: int = 2):
+    """Random plants (some open-loop unstable) with a stabilising behaviour gain, and their data at γ = 0.5.
+
+    One shape for every test, so that the rollout and the certificate compile once each.
+    """
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(count, n, n)) / np.sqrt(n) + 0.3 * np.eye(n)
+    B = rng.normal(size=(count, n, m))
+    K0 = np.asarray(oracle.discounted_lqr(A, B, np.eye(n), np.eye(m), 0.0)[1])
+    X0 = rng.normal(size=(count, SETTINGS.episodes, n))
+    C = np.broadcast_to(np.eye(n), (count, n, n))
+    Q = np.broadcast_to(np.eye(n), (count, n, n))
+    data = collect_problems(A, B, C, Q, K0, X0, jnp.full((count, 1), 0.5), jax.random.PRNGKey(seed), SETTINGS)
+    return A, B, K0, data
+
+
+def _abscissa(A, B, K):
+    return np.max(np.linalg.eigvals(A + B @ K).real, axis=-1)
+
+
+def _never_wrong(cert, truth):
+    verdict = np.asarray(cert.verdict)
+    assert not np.any((verdict == Verdict.STABLE) & (truth >= 0))
+    assert not np.any((verdict == Verdict.UNSTABLE) & (truth <= 0))
+    assert np.all((np.asarray(cert.low) < truth) & (truth < np.asarray(cert.high)))
+
+
+def test_certificate_brackets_the_true_abscissa_of_stable_and_unstable_gains():
+    """Off-policy: gains other than the behaviour policy's, stable and unstable, on random plants."""
+    A, B, K0, data = _random_problems(0)
+    rng = np.random.default_rng(1)
+    K = K0[:, None] + rng.normal(size=(3, 14, 2, 4)) * np.linspace(0.0, 2.0, 14)[None, :, None, None]
+    truth = _abscissa(A[:, None], B[:, None], K)
+    assert np.any(truth > 0.05) and np.any(truth < -0.05)
+    cert = certify(data, K)
+    assert np.all(np.asarray(cert.status) == CertificateStatus.CERTIFIED)
+    assert np.all(np.asarray(cert.stats.rank) == 10 + 8)
+    _never_wrong(cert, truth)
+    decided = np.abs(truth) > 1e-3
+    assert np.all(np.asarray(cert.verdict)[decided] == np.where(truth[decided] < 0, Verdict.STABLE, Verdict.UNSTABLE))
+    error = np.abs(np.asarray(cert.abscissa) - truth)
+    width = np.asarray(cert.high - cert.low)
+    assert np.all((error < 1e-3) | (width > error))
+    assert np.median(error) < 1e-5
+
+
+def test_near_the_boundary_the_verdict_may_be_undecided_but_never_wrong():
+    """Gains on the segment from K0 to an unstable gain, bisected onto max Re λ = 0, then nudged by ±1e-8..1e-2."""
+    A, B, K0, data = _random_problems(2)
+    rng = np.random.default_rng(3)
+    K1 = K0 + 3.0 * rng.normal(size=K0.shape)
+    while np.any(_abscissa(A, B, K1) <= 0):
+        K1 = K0 + 2.0 * (K1 - K0)
+    lo, hi = np.zeros(3), np.ones(3)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        unstable = _abscissa(A, B, K0 + mid[:, None, None] * (K1 - K0)) > 0
+        lo, hi = np.where(unstable, lo, mid), np.where(unstable, mid, hi)
+    shift = np.concatenate([-np.logspace(-2, -8, 7), np.logspace(-8, -2, 7)])
+    t = hi[:, None] * (1.0 + shift[None, :])
+    K = K0[:, None] + t[..., None, None] * (K1 - K0)[:, None]
+    truth = _abscissa(A[:, None], B[:, None], K)
+    cert = certify(data, K)
+    _never_wrong(cert, truth)
+    verdict = np.asarray(cert.verdict)
+    assert np.all(verdict[np.abs(truth) > 1e-3] != Verdict.UNDECIDED)
+    assert np.any(verdict == Verdict.UNDECIDED)  # the band exists: |max Re λ| ~ 1e-9 is not decided
+
+
+def test_rediscounted_data_learn_the_gain_of_another_discount():
+    """The data recorded at γ = 0.5 give the discounted-LQR gain at γ = 2 and at γ = 0 (DESIGN §7)."""
+    A, B, K0, data = _random_problems(5)
+    gammas = np.array([2.0, 0.0])
+    result = learn(rediscount(data, gammas), np.eye(2), K0)
+    _, K = oracle.discounted_lqr(A[:, None], B[:, None], np.eye(4), np.eye(2), gammas[None, :])
+    error = np.asarray(oracle.gain_error(result.K, K))
+    assert np.all(np.isin(np.asarray(result.status), [Status.CONVERGED, Status.ILL_CONDITIONED]))
+    assert np.all(error < 1e-5) and np.all(error < 10 * np.asarray(result.stats.error_estimate))
+
+
+def test_bad_input_is_refused_or_flagged():
+    A, B, K0, data = _random_problems(6)
+    with pytest.raises(ValueError, match="K: must be"):
+        certify(data, np.zeros((3, 1, 4)))  # m = 2 inputs, K with 1 row
+    with pytest.raises(ValueError, match="K: must be"):
+        certify(data, np.zeros((3, 2, 5)))  # more states than recorded
+    with pytest.raises(ValueError, match="K: leading axes"):
+        certify(data, np.zeros((5, 2, 4)))
+    with pytest.raises(ValueError, match="weight"):
+        certify(data, K0, weight=-np.eye(3))
+    broken = data._replace(int_xx=data.int_xx.at[0, 0, 3, 0].set(jnp.nan))
+    cert = certify(broken, K0)
+    clean = certify(data, K0)
+    ok = CertificateStatus.CERTIFIED
+    assert np.asarray(cert.status).tolist() == [CertificateStatus.NON_FINITE, ok, ok]
+    assert int(cert.verdict[0]) == Verdict.UNDECIDED and np.isnan(float(cert.abscissa[0]))
+    # The other problems as if certified alone; the behaviour gains are stable, and said to be.
+    np.testing.assert_array_equal(np.asarray(cert.abscissa)[1:], np.asarray(clean.abscissa)[1:])
+    np.testing.assert_array_equal(np.asarray(clean.verdict), Verdict.STABLE)
+    _never_wrong(clean, _abscissa(A, B, K0))
+    np.testing.assert_allclose(np.asarray(clean.abscissa), _abscissa(A, B, K0), atol=1e-3)
+    K_bad = np.array(K0)
+    K_bad[1, 0, 0] = np.inf
+    cert = certify(data, K_bad)
+    assert np.asarray(cert.status).tolist() == [ok, CertificateStatus.NON_FINITE, ok]
+
+
+@pytest.fixture(scope="module")
+def followers():
+    """Every configuration: the paper's five followers (nominal airframes, one loaded) and five random draws."""
+    drawn = rotorcraft.sample(jax.random.PRNGKey(11), 1, 5)
+    params = jax.tree.map(lambda a, b: jnp.concatenate([a, b[0]]), rotorcraft.paper_followers(), drawn)
+    grid = np.geomspace(1.0, 32.0, 8)
+    learned, data = learn_tracking(params, grid, key=jax.random.PRNGKey(12))
+    return params, grid, learned, data
+
+
+def test_learned_tracking_gains_are_certified_like_the_oracle_says(followers):
+    params, grid, learned, data = followers
+    A, B, _ = rotorcraft.matrices(params)
+    K_f = learned.K[..., : rotorcraft.N_STATE]
+    truth = np.asarray(oracle.closed_loop_abscissa(A[:, None], B[:, None], K_f))
+    cert = certify(data, K_f)
+    _never_wrong(cert, truth)
+    assert np.all(np.asarray(cert.verdict)[np.abs(truth) > 1e-3] != Verdict.UNDECIDED)
+    assert np.max(np.abs(np.asarray(cert.abscissa) - truth)) < 1e-4
+
+
+def test_gamma_critical_from_data_against_the_oracle(followers):
+    params, grid, learned, data = followers
+    A, B, C = rotorcraft.matrices(params)
+    cert = certify(data, learned.K[..., : rotorcraft.N_STATE])
+    found = gamma_critical_from_data(grid, cert)
+    exact = np.asarray(oracle.critical_discount(A, B, C, PAPER_Q, PAPER_R))
+    estimate, low, high = (np.asarray(x) for x in found)
+    assert np.all(exact <= high)  # a gain certified unstable at γ: γ_c ≤ γ
+    assert np.all(np.isinf(estimate[np.isinf(exact)]))  # never finite where the oracle says inf
+    # Every grid gain the data call stable is stable (the grid cannot see excursions between its points).
+    _, K = oracle.discounted_lqr(A[:, None], B[:, None], np.swapaxes(C, -1, -2)[:, None] @ PAPER_Q @ C[:, None], PAPER_R,
+                                 grid[None, :])  # fmt: skip
+    margin = np.asarray(oracle.closed_loop_abscissa(A[:, None], B[:, None], K))
+    assert np.all(margin[grid[None, :] <= low[:, None]] < 0)
+    inside = np.isfinite(high) & (low > 0)
+    assert inside.sum() >= 3
+    assert np.all((low[inside] <= exact[inside]) & (np.abs(estimate[inside] / exact[inside] - 1) < 0.15))
+    with pytest.raises(ValueError, match="gammas"):
+        gamma_critical_from_data(grid[::-1], cert)
