@@ -38,10 +38,12 @@ from ._vech import off_diagonal_weights, unvech, vech, vech_indices, vech_size
 from .data import BellmanData
 from .learner import (
     DIVERGENCE_LIMIT,
+    Status,
     _column_scale,
     _noise_level_factor,
     _triangular_cond,
     default_rank_rtol,
+    learn,
 )
 
 # Test discounts: γ_e = 2 (α̂ ± d), d = scale · LADDER (scale: half the largest |λ(L̂)|, the
@@ -376,3 +378,77 @@ def _gamma_critical(gammas, verdict, abscissa) -> GammaCritical:
     estimate = jnp.clip(jnp.exp(l0 + t * (l1 - l0)), low, high)
     estimate = jnp.where(first_unstable == 0, gammas[0], estimate)  # unstable at once: γ_c ≤ the grid's first
     return GammaCritical(jnp.where(jnp.isfinite(high), estimate, jnp.inf), low, high)
+
+
+def refine_gamma_critical(
+    data: BellmanData, R, gammas, K, certificate: Certificate, *, states: int, steps: int = 3
+) -> GammaCritical:
+    """:func:`gamma_critical_from_data`, then the bracket narrowed by learning and certifying inside it.
+
+    ``data`` (batch ``[...]``) and ``K [..., G, m, n]`` (the full gains learned from them at
+    each γ of ``gammas``, e.g. a tracking gain's 20 columns) and ``certificate [..., G]`` (of
+    their first ``states`` columns, the plant's own). Where the grid brackets γ_c between a
+    certified-stable and a certified-unstable gain, each of ``steps`` steps learns the gain
+    at a γ inside the bracket (regula falsi on the certified abscissa, in log γ) from the
+    same data rediscounted to it (no new flight), warm-started from the stable end, and
+    certifies it; a certified verdict moves one end. Elsewhere the grid's answer stands.
+    Learning options are the learner's defaults.
+    """
+    found = gamma_critical_from_data(gammas, certificate)
+    batch = tuple(np.shape(data.max_abs_state))
+    if tuple(np.shape(K))[: len(batch) + 1] != batch + (len(gammas),):
+        raise ValueError(f"K: must be [..., {len(gammas)}, m, n] with the data's batch {batch} in front, got {np.shape(K)}")
+    return _refine(data, jnp.asarray(R, jnp.float64), jnp.asarray(gammas, jnp.float64), jnp.asarray(K), certificate.abscissa,
+                   found, steps=int(steps), states=int(states))  # fmt: skip
+
+
+@partial(jax.jit, static_argnames=("steps", "states"))
+def _refine(data, R, gammas, K, abscissa, found: GammaCritical, *, steps, states) -> GammaCritical:
+    batch = data.max_abs_state.shape
+    size, G = math.prod(batch), gammas.shape[0]
+    m, n = K.shape[-2:]
+    flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), (data, K, abscissa, found))
+    weight = jnp.eye(states)
+    rtol = default_rank_rtol(data.delta_xx.shape[-2], vech_size(states) + m * states)
+
+    def one(args):
+        data, K, abscissa, found = args
+        g0 = jnp.argmin(data.gamma)
+        delta0, ixx0, ixu0, cost0, gamma0 = (
+            data.delta_xx[g0],
+            data.int_xx[g0],
+            data.int_xu[g0],
+            data.int_cost[g0],
+            data.gamma[g0],
+        )
+        hi_index = jnp.clip(jnp.searchsorted(gammas, found.high), 0, G - 1)
+        lo_index = jnp.clip(hi_index - 1, 0, G - 1)
+        bracketed = jnp.isfinite(found.high) & (found.low > 0) & (gammas[lo_index] == found.low)
+
+        def refine():
+            def step(_, state):
+                lo, hi, a_lo, a_hi, K_lo, estimate = state
+                t = jnp.clip(-a_lo / (a_hi - a_lo), 0.1, 0.9)  # kept off the ends: regula falsi stalls on one side
+                gamma = jnp.exp(jnp.log(lo) + t * (jnp.log(hi) - jnp.log(lo)))
+                shifted = BellmanData((delta0 + (gamma0 - gamma) * ixx0)[None], ixx0[None], ixu0[None], cost0[None],
+                                      gamma[None], data.max_abs_state)  # fmt: skip
+                result = jax.tree.map(lambda x: x[0], learn(shifted, R, K_lo))
+                cert = jax.tree.map(lambda x: x[0], _certify_problem(delta0, ixx0, ixu0, gamma0, data.max_abs_state,
+                                                                      result.K[None, :, :states], weight, rtol))  # fmt: skip
+                good = (result.status == Status.CONVERGED) & (cert.status == CertificateStatus.CERTIFIED)
+                stable, unstable = good & (cert.verdict == Verdict.STABLE), good & (cert.verdict == Verdict.UNSTABLE)
+                undecided = good & (cert.verdict == Verdict.UNDECIDED)  # within the band of 0: γ_c is here
+                estimate = jnp.where(undecided, gamma, estimate)
+                return (jnp.where(stable, gamma, lo), jnp.where(unstable, gamma, hi), jnp.where(stable, cert.abscissa, a_lo),
+                        jnp.where(unstable, cert.abscissa, a_hi), jnp.where(stable, result.K, K_lo), estimate)  # fmt: skip
+
+            start = (found.low, found.high, abscissa[lo_index], abscissa[hi_index], K[lo_index], jnp.asarray(jnp.nan))
+            lo, hi, a_lo, a_hi, _, estimate = jax.lax.fori_loop(0, steps, step, start)
+            t = jnp.clip(-a_lo / (a_hi - a_lo), 0.0, 1.0)
+            interpolated = jnp.exp(jnp.log(lo) + t * (jnp.log(hi) - jnp.log(lo)))
+            return GammaCritical(jnp.where(jnp.isnan(estimate), interpolated, estimate), lo, hi)
+
+        return jax.lax.cond(bracketed, refine, lambda: found)
+
+    out = jax.lax.map(one, flat)
+    return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

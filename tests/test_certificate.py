@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from rfjax import oracle, rotorcraft
-from rfjax.certificate import CertificateStatus, Verdict, certify, gamma_critical_from_data, rediscount
+from rfjax.certificate import (
+    CertificateStatus,
+    Verdict,
+    certify,
+    gamma_critical_from_data,
+    rediscount,
+    refine_gamma_critical,
+)
 from rfjax.data import DataSettings
 from rfjax.learner import Status, learn
 from rfjax.rollout import collect_problems
@@ -164,3 +171,9 @@ def test_gamma_critical_from_data_against_the_oracle(followers):
     assert np.all((low[inside] <= exact[inside]) & (np.abs(estimate[inside] / exact[inside] - 1) < 0.15))
     with pytest.raises(ValueError, match="gammas"):
         gamma_critical_from_data(grid[::-1], cert)
+    # Learning and certifying inside the bracket, from the same data rediscounted, narrows it onto γ_c.
+    refined = refine_gamma_critical(data, PAPER_R, grid, learned.K, cert, states=rotorcraft.N_STATE, steps=3)
+    r_estimate, r_low, r_high = (np.asarray(x) for x in refined)
+    assert np.all((low <= r_low) & (r_high <= high) & (r_low <= exact) & (exact <= r_high))
+    assert np.all(np.abs(r_estimate[inside] / exact[inside] - 1) < 0.02)
+    assert np.all(np.isinf(r_estimate[np.isinf(exact)]))
