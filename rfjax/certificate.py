@@ -116,7 +116,7 @@ class _Identified(NamedTuple):
     """The δ columns of one problem regressed on [vec(Ixuᵀ) | vech2(Ixx)] on x: δ·P = U Y_U p + I Y_I p + residual.
 
     The span of [U | I] is that of [gain block of K | I] for every K, so this one regression
-    serves every gain (``_operator``). Coefficients in unscaled units; the triangle and the
+    serves every gain (``_certify_gain``). Coefficients in unscaled units; the triangle and the
     residual block in the column-scaled ones.
     """
 
