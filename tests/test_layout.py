@@ -65,11 +65,8 @@ MODEL_SIDE = ("rfjax.rollout", "rfjax.oracle", "rfjax.rotorcraft", "rfjax.format
               "rfjax.tracking", "rfjax.output_regulation")  # fmt: skip
 
 
-MODEL_FREE = (
-    "rfjax.learner",
-    "rfjax.blocks",
-    "rfjax.regulator",
-)  # what learns from data: the data contract and one another only
+# What learns from data: it imports the data contract and one another only.
+MODEL_FREE = ("rfjax.learner", "rfjax.blocks", "rfjax.regulator", "rfjax.certificate")
 
 
 @pytest.mark.parametrize("module", MODEL_FREE)
