@@ -200,7 +200,7 @@ def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: in
         def step(X, g):
             return X @ Phi_t + g, X
 
-        X_end, Xk = jax.lax.scan(step, X, forcing_i, unroll=True)
+        X_end, Xk = jax.lax.scan(step, X, forcing_i, unroll=True)  # straight-line steps: 20 % less CPU for the channels
         Xk = jnp.swapaxes(Xk, 0, 1)  # [E, steps, n]
         stages = (Xk @ Sx_t + w_i @ Sw_t).reshape(E, 4 * steps, n)  # step-major, then stage
         inputs = (Xk @ Ux_t + w_i @ Uw_t).reshape(E, 4 * steps, m)
@@ -245,23 +245,9 @@ _STATIC = ("steps_per_interval", "intervals", "exploration", "blocks")
 
 @partial(jax.jit, static_argnames=_STATIC)
 def collect(
-    A,
-    B,
-    C,
-    Q,
-    K0,
-    X0,
-    gamma,
-    key,
-    dt,
-    noise_scale,
-    noise=None,
-    *,
-    steps_per_interval,
-    intervals,
-    exploration=BUILT_IN,
-    blocks=None,
-) -> BellmanData:
+    A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN,
+    blocks=None
+) -> BellmanData:  # fmt: skip
     """Simulate Ẋ = A X + B u, u = K0 X + ν(t), from each initial state; record eq. (28)'s data.
 
     One problem: ``A [n, n]``, ``B [n, m]``, ``C [p, n]`` and ``Q [p, p]`` (the cost is
@@ -272,7 +258,9 @@ def collect(
     :class:`~rfjax.data.MeasurementNoise` or ``None``) are traced: new values do not
     recompile. ``exploration``: a :class:`~rfjax.data.Sinusoids` (its ``amplitude`` unused:
     ``noise_scale`` sets it) or a signal ``nu(t) -> [m]``. Rows are episode-major: row
-    ``e * intervals + i``.
+    ``e * intervals + i``. ``blocks`` (a tuple of :class:`~rfjax.data.Block`, static): the
+    whole plant is simulated and each block's data recorded from its own states, inputs and
+    errors (its cost weighted by its part of Q); returns one BellmanData per block.
     """
     keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(X0.shape[0]))
     return _episodes(
@@ -280,58 +268,28 @@ def collect(
     )
 
 
-@partial(jax.jit, static_argnames=_STATIC + ("batch_size",))
+@partial(jax.jit, static_argnames=_STATIC)
 def collect_batch(
-    A,
-    B,
-    C,
-    Q,
-    K0,
-    X0,
-    gamma,
-    key,
-    dt,
-    noise_scale,
-    noise=None,
-    *,
-    steps_per_interval,
-    intervals,
-    exploration=BUILT_IN,
-    blocks=None,
-    batch_size=None,
-) -> BellmanData:
+    A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN,
+    blocks=None
+) -> BellmanData:  # fmt: skip
     """:func:`collect` for a batch of problems stacked on a leading axis of every argument.
 
     One compiled call integrates every problem (all agents, draws and discount factors),
-    ``batch_size`` problems at a time (default one); outputs have the leading axis in
-    front of BellmanData's shapes.
+    one problem after another; outputs have the leading axis in front of BellmanData's shapes.
     """
     one = partial(
         collect.__wrapped__, steps_per_interval=steps_per_interval, intervals=intervals, exploration=exploration,
         blocks=blocks,
     )  # fmt: skip
     # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
-    # CPU each keeps its working set in cache, which is faster for the 20-state problem
-    # (bench/README.md); small problems (a few episodes, or blocks) gain from a vmapped batch.
-    args = (A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise)
-    return jax.lax.map(lambda args: one(*args), args, batch_size=batch_size)
+    # CPU each keeps its working set in cache, which is faster (bench/README.md); for the
+    # channels' data (4 episodes, blocks), vmapped batches of 16 or 128 were no faster.
+    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise))
 
 
 def collect_problems(
-    A,
-    B,
-    C,
-    Q,
-    K0,
-    X0,
-    gamma,
-    key,
-    settings: DataSettings,
-    *,
-    exploration=BUILT_IN,
-    noise=None,
-    blocks=None,
-    batch_size=None,
+    A, B, C, Q, K0, X0, gamma, key, settings: DataSettings, *, exploration=BUILT_IN, noise=None, blocks=None
 ) -> BellmanData:
     """Collect ``[size]`` problems with the data settings ``settings``; problem i explores with ``fold_in(key, i)``.
 
@@ -339,7 +297,7 @@ def collect_problems(
     except ``settings``; ``noise`` is a :class:`~rfjax.data.MeasurementNoise` whose fields
     broadcast against ``[size, channels]``, or ``None``. The seeding is the one contract
     that makes a problem's data independent of the batch it is computed in. ``blocks``
-    and ``batch_size`` as for :func:`collect_batch`.
+    as for :func:`collect`.
     """
     size = X0.shape[0]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(size))
@@ -350,5 +308,5 @@ def collect_problems(
     return collect_batch(
         A, B, C, Q, K0, X0, gamma, keys, jnp.full(size, settings.dt, A.dtype), noise_scale, noise,
         steps_per_interval=settings.steps_per_interval, intervals=settings.intervals, exploration=exploration,
-        blocks=blocks, batch_size=batch_size,
+        blocks=blocks,
     )  # fmt: skip

@@ -137,7 +137,8 @@ def followers():
     drawn = rotorcraft.sample(jax.random.PRNGKey(11), 1, 5)
     params = jax.tree.map(lambda a, b: jnp.concatenate([a, b[0]]), rotorcraft.paper_followers(), drawn)
     grid = np.geomspace(1.0, 32.0, 8)
-    learned, data = learn_tracking(params, grid, key=jax.random.PRNGKey(12))
+    # The 20-state data: the certificate reads the follower's own 12 states off them.
+    learned, data = learn_tracking(params, grid, key=jax.random.PRNGKey(12), structure="full")
     return params, grid, learned, data
 
 
