@@ -19,12 +19,14 @@ Like :mod:`rfjax.learner`, this module sees only data, R and K0.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .data import BellmanData, Block
-from .learner import LearnResult, LearnStats, learn
+from .learner import DEFAULT_ACCURACY, DEFAULT_MAX_ITERS, DEFAULT_TOL, LearnResult, LearnStats, learn
 
 __all__ = ["Block", "block_gain", "check_block_gain", "check_decoupled", "check_partition", "learn_blocks"]
 
@@ -105,14 +107,30 @@ def block_gain(K, block: Block):
     return K[..., np.asarray(block.inputs)[:, None], np.asarray(block.states)[None, :]]
 
 
-def learn_blocks(data: tuple[BellmanData, ...], blocks: tuple[Block, ...], R, K0, **options) -> LearnResult:
+@partial(jax.jit, static_argnames=("blocks", "max_iters", "method", "keep_history", "batch_size"))
+def learn_blocks(
+    data: tuple[BellmanData, ...],
+    blocks: tuple[Block, ...],
+    R,
+    K0,
+    *,
+    max_iters: int = DEFAULT_MAX_ITERS,
+    tol=DEFAULT_TOL,
+    accuracy=DEFAULT_ACCURACY,
+    rank_rtol=None,
+    method: str = "qr",
+    keep_history: bool = False,
+    batch_size: int = 1,
+) -> LearnResult:
     """Algorithm 1 on each block's data; the results assembled into the whole plant's.
 
     ``data``: one :class:`~rfjax.data.BellmanData` per block, each with batch ``[...]``
     (as :func:`rfjax.rollout.collect_problems` records them with ``blocks``). ``R [m, m]``
     and ``K0 [m, n]`` are the whole plant's (block diagonal over the partition: see
-    :func:`check_decoupled`); ``options`` go to :func:`rfjax.learner.learn`. Blocks of the
-    same size are learned in one call.
+    :func:`check_decoupled`); ``blocks`` is static (a tuple of Blocks of ints, as
+    :func:`check_partition` returns it); the options are those of
+    :func:`rfjax.learner.learn`. Blocks of the same size are learned in one call, and
+    the whole (stacking, learning, assembly) is one compiled program.
 
     Returns a :class:`~rfjax.learner.LearnResult` with batch ``[..., G]``: ``K [m, n]`` and
     ``P [n, n]`` assembled (zero outside the blocks, which the structure fixes, so
@@ -132,7 +150,10 @@ def learn_blocks(data: tuple[BellmanData, ...], blocks: tuple[Block, ...], R, K0
         stacked = jax.tree.map(lambda *fields, axis=axis: jnp.stack(fields, axis), *(data[k] for k in members))
         R_b = jnp.stack([R[..., np.asarray(blocks[k].inputs)[:, None], np.asarray(blocks[k].inputs)] for k in members], -3)
         K0_b = jnp.stack([block_gain(K0, blocks[k]) for k in members], -3)
-        result = learn(stacked, R_b, K0_b, **options)  # batch [..., len(members), G]
+        result = learn(
+            stacked, R_b, K0_b, max_iters=max_iters, tol=tol, accuracy=accuracy, rank_rtol=rank_rtol, method=method,
+            keep_history=keep_history, batch_size=batch_size,
+        )  # fmt: skip  # batch [..., len(members), G]
         for j, k in enumerate(members):
             parts[k] = jax.tree.map(lambda x, j=j, axis=axis: jnp.take(x, j, axis=axis), result)
     return _assemble(tuple(parts), blocks, m, n)

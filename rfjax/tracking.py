@@ -12,6 +12,8 @@ short episodes, each from its own random follower state and reference state ς(0
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -133,23 +135,33 @@ def collect_tracking(
     if rms is not None:
         settings = settings._replace(noise_scale=rms)
     noise = check_measurement_noise(measurement_noise, n, N_INPUT, 4)
+    if initial_states is not None:
+        initial_states = jnp.broadcast_to(jnp.asarray(initial_states), tuple(params.batch_shape) + (settings.episodes, n))
+    return _simulate(
+        params, jnp.asarray(Q), jnp.asarray(K0), initial_states, jnp.asarray(gammas), key, noise, settings=settings,
+        exploration=spec, blocks=blocks,
+    )  # fmt: skip
+
+
+@partial(jax.jit, static_argnames=("settings", "exploration", "blocks"))
+def _simulate(params, Q, K0, initial_states, gammas, key, noise, *, settings, exploration, blocks):
+    """The array part of :func:`collect_tracking`, one compiled program (eager, its few dozen small
+    operations cost about as much as the simulation of the channels' data)."""
+    n = N_STATE + N_REF
     batch = tuple(params.batch_shape)
     size = int(np.prod(batch, dtype=int))
     A, B, C = matrices(params)
-    system = tracking_system(A, B, C, jnp.asarray(Q))
+    system = tracking_system(A, B, C, Q)
     k_x0, k_noise = jax.random.split(key)
-    if initial_states is None:
-        initial_states = random_initial_states(k_x0, batch, settings.episodes)
-    X0 = jnp.broadcast_to(jnp.asarray(initial_states), batch + (settings.episodes, n))
+    X0 = random_initial_states(k_x0, batch, settings.episodes) if initial_states is None else initial_states
 
     def flat(x, tail):
         return jnp.broadcast_to(x, batch + tail).reshape((size,) + tail)
 
     data = collect_problems(
-        flat(system.A, (n, n)), flat(system.B, (n, N_INPUT)), flat(system.C, (4, n)), flat(jnp.asarray(Q), (4, 4)),
-        flat(jnp.asarray(K0), (N_INPUT, n)), flat(X0, (settings.episodes, n)),
-        jnp.broadcast_to(jnp.asarray(gammas), (size, gammas.size)), k_noise, settings, exploration=spec, noise=noise,
-        blocks=blocks,
+        flat(system.A, (n, n)), flat(system.B, (n, N_INPUT)), flat(system.C, (4, n)), flat(Q, (4, 4)),
+        flat(K0, (N_INPUT, n)), flat(X0, (settings.episodes, n)), jnp.broadcast_to(gammas, (size, gammas.size)),
+        k_noise, settings, exploration=exploration, noise=noise, blocks=blocks,
     )  # fmt: skip
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)
 
