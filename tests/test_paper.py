@@ -151,6 +151,68 @@ def test_final_error_is_the_predicted_discount_bias(run):
         assert f["final_error_minus_prediction_m"] < 1e-6
     # The regulator-equation law (9) has no bias.
     assert max(summary["controllers"]["regulator"]["final_position_error_m"]) < 1e-6
+    assert max(summary["controllers"]["learned_regulator"]["final_position_error_m"]) < 1e-6
+
+
+def test_learned_regulator_meets_the_targets(run):
+    # Issue 11's targets, against references computed here: scipy's CARE for K_f, the
+    # residuals of the regulator equations (8) for Π and Γ, and the flight for the error.
+    import scipy.linalg
+
+    from rfjax.formation import leader_matrices
+
+    _, summary, results = run
+    learned, s = results.regulator["result"], paper_scenario.make_scenario({"radius": 10.0, "gamma": 1.0})
+    A_s, C_s = (np.asarray(M) for M in leader_matrices(np.float64))
+    for i, f in enumerate(summary["followers"]):
+        assert f["regulator_status"] == "converged"
+        assert f["regulator_final_position_error_m"] < 1e-6
+        assert f["regulator_gain_rel_error_Kf"] < 1e-7
+        assert f["regulator_rel_error_Pi"] < 1e-6 and f["regulator_rel_error_Gamma"] < 1e-6
+        A, B, C = s.A[i], s.B[i], s.C[i]
+        P = scipy.linalg.solve_continuous_are(A, B, C.T @ s.Q @ C, s.R)
+        K_f = -np.linalg.solve(s.R, B.T @ P)
+        assert np.linalg.norm(learned.K_f[i] - K_f) < 1e-7 * np.linalg.norm(K_f)
+        Pi, Gamma = learned.Pi[i], learned.Gamma[i]
+        scale = np.linalg.norm(A) * np.linalg.norm(Pi) + np.linalg.norm(B) * np.linalg.norm(Gamma)
+        assert np.linalg.norm(A @ Pi + B @ Gamma - Pi @ A_s) < 1e-5 * scale
+        assert np.linalg.norm(C @ Pi - C_s) < 1e-12
+        assert f["regulator_max_real_eig_closed_loop"] < 0.0
+    # Beside the discounted gains, whose error is the discount's millimetres.
+    assert min(f["final_position_error_m"] for f in summary["followers"]) > 1e3 * max(
+        f["regulator_final_position_error_m"] for f in summary["followers"]
+    )
+
+
+def test_learned_gains_are_certified_from_their_own_data(run):
+    # Issue 12: the certificate, from each channel's data and gain alone, against the
+    # eigenvalues of the true closed loop A + B K_f (computed here from the model).
+    _, summary, results = run
+    s = paper_scenario.make_scenario({"radius": 10.0, "gamma": 1.0})
+    for i, f in enumerate(summary["followers"]):
+        K_f = results.episodes.K[i, 0, :, :N_STATE]
+        true = np.max(np.linalg.eigvals(s.A[i] + s.B[i] @ K_f).real)
+        assert f["data_certificate_status"] == "certified"
+        assert f["data_stable"] is True
+        assert f["data_abscissa"] == pytest.approx(true, abs=1e-6)
+        assert f["data_abscissa_low"] < true < f["data_abscissa_high"] < 0.0
+        assert f["data_abscissa"] == pytest.approx(f["max_real_eig_closed_loop_oracle"], abs=1e-5)
+        assert f["data_abscissa"] == max(c["data_abscissa"] for c in f["channels"])
+        assert [c["data_stable"] for c in f["channels"]] == [True] * 4
+        # One learned γ (= 1): γ_c from data is bracketed above it and never contradicts the oracle's.
+        assert f["gamma_critical_from_data_low"] == 1.0
+        assert f["gamma_critical_from_data_high"] is None and f["gamma_critical_from_data"] is None
+    oracle = [f["gamma_critical_oracle"] for f in summary["followers"]]
+    assert oracle[0] == pytest.approx(6.864, abs=1e-3) and oracle[1:] == [None] * 4
+
+
+def test_regulator_figure_and_table(run):
+    _, summary, _ = run
+    assert "fig9_regulator_vs_discount.png" in summary["figures"]
+    table = paper.summary_table(summary).splitlines()
+    assert "learned reg. [m]" in table[1] and "data max Re λ" in table[1]
+    for f, line in zip(summary["followers"], table[2:]):
+        assert f"{f['regulator_final_position_error_m']:.2e}" in line and f"{f['data_abscissa']:.3f}" in line
 
 
 def test_help_documents_every_option(monkeypatch, capsys):

@@ -2,7 +2,8 @@
 
 Figs. 1-5 follow the paper's list (graph, 3-D trajectories, position errors, velocities,
 attitudes); the others show the learning: policy-iteration convergence, learned against
-oracle, and the discount trade-off that sets γ. Every figure is drawn from the results of
+oracle, the discount trade-off that sets γ, and the discount's steady-state error against
+the learned output regulator's. Every figure is drawn from the results of
 :func:`rfjax.experiments.paper_scenario.compute` and stands on its own (title, units, legend).
 """
 
@@ -19,7 +20,13 @@ import numpy as np  # noqa: E402
 from rfjax.oracle import gain_error  # noqa: E402
 from rfjax.rotorcraft import N_STATE  # noqa: E402
 
-from .paper_scenario import CONTROLLER_LABELS, CONTROLLERS, UNKNOWNS, position_metrics, predicted_error  # noqa: E402
+from .paper_scenario import (  # noqa: E402
+    CONTROLLER_LABELS,
+    CONTROLLERS,
+    UNKNOWNS,
+    position_metrics,
+    predicted_error,
+)
 
 DPI = 110
 COLORS = plt.get_cmap("tab10").colors[:5]
@@ -37,6 +44,7 @@ def draw_all(directory: Path, scenario, results) -> list[str]:
         ("fig6_pi_convergence.png", _convergence),
         ("fig7_learned_vs_oracle.png", _learned_vs_oracle),
         ("fig8_gamma_tradeoff.png", _tradeoff),
+        ("fig9_regulator_vs_discount.png", _regulator_vs_discount),
     ]
     names = []
     for name, draw in drawings:
@@ -325,5 +333,57 @@ def _tradeoff(s, r):
         ax.set_xlabel("discount factor γ [1/s]")
         ax.grid(alpha=0.3, which="both")
     fig.suptitle(f"Choosing γ (dotted: γ = {s.gamma:g})", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _regulator_vs_discount(s, r):
+    """The discounted tracker's steady-state error against γ (predicted and flown), the learned regulator's beside it."""
+    tr = r.tradeoff
+    reg = r.regulator
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.4), gridspec_kw={"width_ratios": (1.5, 1)})
+    ax = axes[0]
+    order = np.argsort(r.gammas)
+    flown, _ = position_metrics(r.gamma_flights)  # [G, 5]
+    regulator_final, _ = position_metrics(r.flights)
+    regulator_final = regulator_final[CONTROLLERS.index("learned_regulator")]
+    for i in range(5):
+        ax.loglog(tr["gamma"], tr["bias_m"][i], color=COLORS[i], lw=1.0, label=s.names[i])
+        ax.loglog(r.gammas[order], flown[order, i], "o", color=COLORS[i], ms=5, mfc="none")
+        ax.axhline(max(regulator_final[i], 1e-16), color=COLORS[i], ls="--", lw=0.9)
+    ax.axhline(1e-6, color="k", ls=":", lw=1.0)
+    ax.text(tr["gamma"][0], 1.4e-6, "target 1e−6 m", fontsize=7)
+    ax.axvline(s.gamma, color="0.4", ls=":", lw=1.2)
+    handles = [
+        plt.Line2D([], [], color="0.3", lw=1.0, label="discounted tracker, predicted (oracle gains)"),
+        plt.Line2D([], [], color="0.3", marker="o", mfc="none", ls="none", label="discounted tracker, flown (learned)"),
+        plt.Line2D([], [], color="0.3", ls="--", lw=0.9, label="learned regulator, flown (no discount)"),
+    ]
+    first = ax.legend(handles=handles, fontsize=7, loc="center right")
+    ax.add_artist(first)
+    ax.legend(fontsize=6, loc="lower right")
+    ax.set_xlabel("discount factor γ [1/s]")
+    ax.set_ylabel(f"steady-state distance to slot [m] (flown: at t = {r.flights.t[0, -1]:.0f} s)")
+    ax.set_title("Discount bias against the learned output regulator", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax = axes[1]
+    idx = np.arange(5)
+    bars = (
+        (gain_error(reg["result"].K_f, reg["K_f"]), "K_f against the CARE gain"),
+        (gain_error(reg["result"].Pi, reg["Pi"]), "Π against eq. (8)"),
+        (gain_error(reg["result"].Gamma, reg["Gamma"]), "Γ against eq. (8)"),
+        (np.maximum(regulator_final, 1e-16), "final position error [m]"),
+    )
+    for k, (values, label) in enumerate(bars):
+        ax.bar(idx + (k - 1.5) * 0.2, values, width=0.2, label=label)
+    ax.axhline(1e-6, color="k", ls=":", lw=1.0, label="target: Π, Γ, position")
+    ax.axhline(1e-7, color="k", ls="--", lw=0.8, label="target: K_f")
+    ax.set_yscale("log")
+    ax.set_xticks(idx, [str(i + 1) for i in idx])
+    ax.set_xlabel("follower")
+    ax.set_ylabel("relative error (position: metres)")
+    ax.set_title("Learned regulator, model-free, against the model", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.suptitle("Exact tracking without the model: law (9) learned from data (DESIGN §7)", fontsize=10)
     fig.tight_layout()
     return fig

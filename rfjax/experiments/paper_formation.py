@@ -22,10 +22,16 @@ Steps:
      evolves as ς̇_i = A_s ς_i. One reference trajectory spans a 2-D subspace of ς, so the
      data have rank 161 of 290: the rank-revealing solver (method "svd") identifies K_f,
      and K_s only along that subspace. Flights much shorter than 60 s lose rank.
-  4. Formation flight from the paper's initial states (observers start at zero) with
-     the several-episode learned gains, the one-flight learned gains, the oracle gains
-     and the regulator-equation law (9), all on the same scenario.
-  5. Figures, DIR/summary.json and DIR/flight.npz (trajectories of every controller).
+  4. The learned output regulator (DESIGN §7): each follower learns, from its own
+     episodes and without the model, the undiscounted gain K_f and the solution (Π, Γ)
+     of the regulator equations (8), and so law (9) with no discount bias.
+  5. Each several-episode gain certified from its own data (DESIGN §8): max Re λ(A + B K_f)
+     with a bracket and a verdict, and the critical discount from data over the learned γ.
+  6. Formation flight from the paper's initial states (observers start at zero) with
+     the several-episode learned gains, the one-flight learned gains, the oracle gains,
+     the regulator-equation law (9) and the learned regulator, all on the same scenario;
+     and the several-episode gains learned at every γ, for the bias figure.
+  7. Figures, DIR/summary.json and DIR/flight.npz (trajectories of every controller).
 
 Everything goes to a staging directory first and is moved into DIR only when the run
 succeeds: a failed run leaves an existing DIR untouched. The command line sets the host's
@@ -43,6 +49,7 @@ from rfjax._checks import positive_int
 from rfjax._output import staged_directory, write_json_atomic
 from rfjax._progress import Progress
 from rfjax.oracle import gain_error
+from rfjax.output_regulation import GAMMA_START, REGULATOR_SETTINGS
 from rfjax.rotorcraft import N_STATE
 from rfjax.tracking import TRACKING_SETTINGS, default_settings, problem_sizes
 
@@ -205,7 +212,7 @@ class Stages:
 
 def run(args) -> int:
     values = _resolve_episodes(resolve(args, OPTIONS))
-    stages = Stages(total=5)
+    stages = Stages(total=6)
     from . import paper_figures  # matplotlib: imported only when the command runs, not for --help
 
     stages.report("setting up the scenario and the oracle")
@@ -230,6 +237,7 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
     import jax
 
     from rfjax import __version__, status_name
+    from rfjax.certificate import CertificateStatus
     from rfjax.formation import desired_states
     from rfjax.oracle import closed_loop_abscissa
 
@@ -242,7 +250,9 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
     second_predicted = predicted_error(second_E, r.second, s)
     predicted = predicted_error(r.bias["E"], r.flights, s)  # [c, 5, 4]
     measured = r.flights.slot_error[:, -1]  # [c, 5, 4]
-    margins = np.asarray(closed_loop_abscissa(s.A[None], s.B[None], r.gains[..., :N_STATE]))  # [4, 5]
+    margins = np.asarray(closed_loop_abscissa(s.A[None], s.B[None], r.gains[..., :N_STATE]))  # [c, 5]
+    reg, cert = r.regulator["result"], r.certificate
+    gamma_final, _ = position_metrics(r.gamma_flights)  # [G, 5]
     observer_final = np.max(np.abs(r.flights.observer_error[0, -1]), axis=-1)
     fixed_point = np.asarray(desired_states(s.graph, r.flights.leader[0, -1], s.offsets))
     fixed_point_error = np.max(np.abs(r.flights.sigma[0, -1] - fixed_point), axis=-1)
@@ -272,7 +282,24 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
                     np.linalg.norm(measured[c["learned"], i, :3] - predicted[c["learned"], i, :3])
                 ),
                 "observer_final_error": float(observer_final[i]),
-                "channels": _channel_entries(ep, i),
+                "regulator_final_position_error_m": float(final[c["learned_regulator"], i]),
+                "regulator_rms_position_error_last5s_m": float(rms[c["learned_regulator"], i]),
+                "regulator_gain_rel_error_Kf": float(gain_error(reg.K_f[i], r.regulator["K_f"][i])),
+                "regulator_rel_error_Pi": float(gain_error(reg.Pi[i], r.regulator["Pi"][i])),
+                "regulator_rel_error_Gamma": float(gain_error(reg.Gamma[i], r.regulator["Gamma"][i])),
+                "regulator_status": status_name(reg.status[i]),
+                "regulator_error_estimate": float(reg.stats.error_estimate[i]),
+                "regulator_max_real_eig_closed_loop": float(margins[c["learned_regulator"], i]),
+                "data_abscissa": float(cert["abscissa"][i, 0]),
+                "data_abscissa_low": _finite(cert["low"][i, 0]),
+                "data_abscissa_high": _finite(cert["high"][i, 0]),
+                "data_stable": _verdict(cert["verdict"][i, 0]),
+                "data_certificate_status": CertificateStatus(int(cert["status"][i, 0])).label,
+                "gamma_critical_from_data": _finite(cert["gamma_critical"]["estimate"][i]),
+                "gamma_critical_from_data_low": _finite(cert["gamma_critical"]["low"][i]),
+                "gamma_critical_from_data_high": _finite(cert["gamma_critical"]["high"][i]),
+                "gamma_critical_oracle": _finite(cert["gamma_critical_oracle"][i]),
+                "channels": _channel_entries(ep, i, cert["channels"]),
                 "single_flight": {
                     "data_rank": int(sf.stats.rank[i, 0]),
                     "unknowns": int(sf.stats.unknowns[i, 0]),
@@ -351,6 +378,9 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
                     "max_iterations": int(ep.stats.iterations[:, k].max()),
                     "max_predicted_bias_m": float(speed_bias(r.oracle["E"][:, k], s.leader0).max()),
                     "max_margin_oracle": float(r.oracle["margin"][:, k].max()),
+                    "max_data_abscissa": float(cert["abscissa"][:, k].max()),
+                    "data_stable": [_verdict(v) for v in cert["verdict"][:, k]],
+                    "final_position_error_m": gamma_final[k].tolist(),
                 }
                 for k, g in enumerate(r.gammas)
             ],
@@ -366,19 +396,27 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
             "dt_s": DT,
             "interval_s": TRACKING_SETTINGS.interval,
             "single_flight_rows": r.single_info["rows"],
+            "learned_regulator_data": {
+                "episodes": REGULATOR_SETTINGS.episodes,
+                "intervals": REGULATOR_SETTINGS.intervals,
+                "dt_s": REGULATOR_SETTINGS.dt,
+                "gamma_start": GAMMA_START,
+            },
         },
         "timing_s": stages,
         "versions": {"rfjax": __version__, "jax": jax.__version__},
     }
 
 
-def _channel_entries(result, i: int) -> list[dict]:
-    """Per channel (x, y, z, ψ) of follower ``i`` at the first γ: the verdict of each channel's own problem."""
+def _channel_entries(result, i: int, certificate=None) -> list[dict]:
+    """Per channel (x, y, z, ψ) of follower ``i`` at the first γ: the verdict of each channel's own problem,
+    and (``certificate``: per-channel arrays [4, 5, G]) its gain's certificate from its own data."""
     from rfjax import status_name
     from rfjax.channels import CHANNEL_NAMES
 
-    return [
-        {
+    entries = []
+    for k, (name, part) in enumerate(zip(CHANNEL_NAMES, result.blocks)):
+        entry = {
             "channel": name,
             "status": status_name(part.status[i, 0]),
             "data_rank": int(part.stats.rank[i, 0]),
@@ -386,8 +424,24 @@ def _channel_entries(result, i: int) -> list[dict]:
             "condition_number": float(part.stats.cond[i, 0]),
             "error_estimate": float(part.stats.error_estimate[i, 0]),
         }
-        for name, part in zip(CHANNEL_NAMES, result.blocks)
-    ]
+        if certificate is not None:
+            entry["data_abscissa"] = float(certificate["abscissa"][k, i, 0])
+            entry["data_stable"] = _verdict(certificate["verdict"][k, i, 0])
+        entries.append(entry)
+    return entries
+
+
+def _finite(value):
+    """A float for JSON, None for ±inf (no bound: beyond the grid, or no test decides)."""
+    value = float(value)
+    return value if np.isfinite(value) else None
+
+
+def _verdict(code):
+    """A certificate's verdict for summary.json: true (stable), false (unstable) or "undecided"."""
+    from rfjax.certificate import Verdict
+
+    return {Verdict.STABLE: True, Verdict.UNSTABLE: False}.get(Verdict(int(code)), "undecided")
 
 
 def save_trajectories(path, s: Scenario, r: Results) -> None:
@@ -411,10 +465,12 @@ def save_trajectories(path, s: Scenario, r: Results) -> None:
 def summary_table(summary) -> str:
     lines = [
         f"γ = {summary['gamma']:g}; model-free gains from several episodes ({summary['learner']} learner), flown in "
-        "formation; one flight learned whole (290 unknowns) and as four channels; the second manoeuvre's final error:",
+        "formation; one flight learned whole (290 unknowns) and as four channels; the second manoeuvre's final error; "
+        "the learned regulator's final error; the several-episode gain's abscissa certified from its data:",
         f"{'follower':<28}{'|ΔKf|/|Kf|':>12}{'|ΔK|/|K|':>11}{'it':>4}{'status':>11}{'rank':>9}"
         f"{'max Re λ':>10}{'final [m]':>11}{'bias [m]':>10}{'1-flight rank':>15}{'|ΔKf| 1-fl':>12}"
-        f"{'ch. rank':>10}{'|ΔK| ch.':>10}{'2nd [m]: 290':>14}{'ch.':>10}{'oracle':>10}",
+        f"{'ch. rank':>10}{'|ΔK| ch.':>10}{'2nd [m]: 290':>14}{'ch.':>10}{'oracle':>10}"
+        f"{'learned reg. [m]':>18}{'data max Re λ':>15}{'stable':>10}",
     ]
     for f in summary["followers"]:
         sf, sc, second = f["single_flight"], f["single_flight_channels"], f["second_manoeuvre"]
@@ -428,5 +484,6 @@ def summary_table(summary) -> str:
                 f"{second[name]['final_position_error_m']:>{w}.2e}"
                 for name, w in zip(SECOND_MANOEUVRE_CONTROLLERS, (14, 10, 10))
             )  # fmt: skip
+            + f"{f['regulator_final_position_error_m']:>18.2e}{f['data_abscissa']:>15.3f}{str(f['data_stable']):>10}"
         )
     return "\n".join(lines)

@@ -2,8 +2,9 @@
 
 :func:`make_scenario` sets up the leader, the five followers, the graph and the formation
 (DESIGN §2); :func:`compute` finds the oracle's gains, learns each follower's gain in both
-modes and flies the formation with every controller; the metrics turn the flights into
-the numbers of the summary. The command (:mod:`rfjax.experiments.paper_formation`) and
+modes and its output regulator (DESIGN §7), certifies the learned gains from their own data
+(DESIGN §8) and flies the formation with every controller; the metrics turn the flights
+into the numbers of the summary. The command (:mod:`rfjax.experiments.paper_formation`) and
 the figures (:mod:`rfjax.experiments.paper_figures`) both build on this module.
 """
 
@@ -35,13 +36,14 @@ SECOND_LEADER0 = (0.0, 0.0, 5.0, 0.0, -6.0, 12.0, -3.0, 0.1)
 SECOND_MANOEUVRE_CONTROLLERS = ("single_flight", "single_flight_channels", "oracle")
 # Discount grid of the bias/stability trade-off (oracle, cheap), 0.01 .. 10.
 TRADEOFF_GRID = tuple(np.geomspace(0.01, 10.0, 46).tolist())
-CONTROLLERS = ("learned", "single_flight", "single_flight_channels", "oracle", "regulator")
+CONTROLLERS = ("learned", "single_flight", "single_flight_channels", "oracle", "regulator", "learned_regulator")
 CONTROLLER_LABELS = {
     "learned": "learned (several episodes)",
     "single_flight": "learned (one flight, 290 unknowns)",
     "single_flight_channels": "learned (one flight, four channels)",
     "oracle": "oracle K* (eq. 19)",
     "regulator": "regulator law (9)",
+    "learned_regulator": "learned regulator",
 }
 
 
@@ -107,6 +109,9 @@ class Results(NamedTuple):
     gains: np.ndarray  # [c, 5, 4, 20] the flown gains, in CONTROLLERS order
     bias: dict  # E [c, 5, 4, 8]: steady-state error matrix of each flown gain
     second: object  # FlightResult [3, ...]: SECOND_MANOEUVRE_CONTROLLERS behind the leader SECOND_LEADER0
+    regulator: dict  # the learned output regulator: result (RegulatorResult [5]); oracle K_f (CARE), Pi, Gamma
+    certificate: dict  # the several-episode gains certified from their own data, [5, G]; γ_c from data [5]
+    gamma_flights: object  # FlightResult [G, ...]: the several-episode gain learned at each of gammas
 
 
 def compute(scenario: Scenario, values, stages) -> Results:
@@ -121,21 +126,31 @@ def compute(scenario: Scenario, values, stages) -> Results:
         f"learning, several episodes ({values['learner']}): 5 followers x {values['episodes']} episodes, "
         f"{gammas.size} discount(s)"
     )
-    episodes = _learn_episodes(scenario, values, gammas, jax.random.fold_in(key, 0))
+    episodes, episode_data = _learn_episodes(scenario, values, gammas, jax.random.fold_in(key, 0))
+    certificate = _certify_episodes(scenario, values, gammas, episodes, episode_data)
     stages.end("learn_episodes")
     stages.report(f"learning along one {values['flight_time']:g} s flight (observer warm-up {values['warmup']:g} s)")
     single, single_channels, single_info = _learn_single_flight(scenario, values, jax.random.fold_in(key, 1))
     stages.end("learn_single_flight")
-    stages.report(f"formation flight, {values['horizon']:g} s, {len(CONTROLLERS)} controllers, and a second manoeuvre")
+    stages.report("learning the output regulator (K_f at γ = 0, Π and Γ of eq. 8) from each follower's own episodes")
+    regulator = _learn_regulator(scenario, jax.random.fold_in(key, 2))
+    stages.end("learn_regulator")
+    stages.report(
+        f"formation flight, {values['horizon']:g} s, {len(CONTROLLERS)} controllers, a second manoeuvre, "
+        f"and the gains learned at {gammas.size} discount(s)"
+    )
     K_star = oracle["K"][:, 0]
-    gains = np.stack([episodes.K[:, 0], single.K[:, 0], single_channels.K[:, 0], K_star, _regulator_gain(scenario, K_star)])
+    gains = np.stack([episodes.K[:, 0], single.K[:, 0], single_channels.K[:, 0], K_star, _regulator_gain(scenario, K_star),
+                      np.asarray(regulator["result"].K)])  # fmt: skip
     flights, E = _fly(scenario, values, gains)
     second, _ = _fly(scenario, values, gains[[CONTROLLERS.index(c) for c in SECOND_MANOEUVRE_CONTROLLERS]],
                      leader0=np.asarray(SECOND_LEADER0))  # fmt: skip
+    gamma_flights, _ = _fly(scenario, values, np.moveaxis(episodes.K, 1, 0))
     stages.end("flight")
     return Results(
-        gammas, oracle, tradeoff, episodes, single, single_channels, single_info, flights, gains, {"E": E}, second
-    )
+        gammas, oracle, tradeoff, episodes, single, single_channels, single_info, flights, gains, {"E": E}, second,
+        regulator, certificate, gamma_flights,
+    )  # fmt: skip
 
 
 def _oracle(s: Scenario, gammas):
@@ -160,16 +175,82 @@ def _oracle(s: Scenario, gammas):
 
 
 def _learn_episodes(s: Scenario, values, gammas, key):
-    """Several-episode mode: random x(0) and ς(0) per episode, every learned γ from the same data."""
+    """Several-episode mode: random x(0) and ς(0) per episode, every learned γ from the same data.
+
+    Returns the result and its data (one BellmanData, or a tuple of four, one per channel).
+    """
     import jax
 
     from rfjax import tracking
 
     settings = default_settings(values["learner"])._replace(episodes=values["episodes"], noise_scale=values["noise"])
-    result, _ = tracking.learn_tracking(
+    result, data = tracking.learn_tracking(
         s.params, gammas, key=key, Q=s.Q, R=s.R, settings=settings, keep_history=True, structure=values["learner"]
     )
-    return jax.tree.map(np.asarray, result)
+    return jax.tree.map(np.asarray, result), data
+
+
+def _certify_episodes(s: Scenario, values, gammas, episodes, data) -> dict:
+    """Each several-episode gain K_f(γ) certified from the data it was learned from (DESIGN §8), and γ_c from data.
+
+    The certificate needs the plant's own states: with the channel learner each channel's
+    gain is certified on its own data and plant states (x, y: 4; z, ψ: 2), and since the
+    channels are decoupled the follower's spectrum is their union, so its abscissa and
+    both ends of the bracket are the channels' largest; with the full learner, the gain's
+    first 12 columns on the 20-state data. Arrays [5, G] in ``gammas`` order, per channel
+    [4, 5, G] (channels only); γ_c from data over the learned grid (ascending) beside the
+    oracle's exact :func:`rfjax.oracle.critical_discount`, [5].
+    """
+    from rfjax import certify, gamma_critical_from_data, oracle
+    from rfjax.certificate import Certificate, Verdict
+    from rfjax.tracking import TRACKING_BLOCKS
+
+    if values["learner"] == "channels":
+        parts = []
+        for block, block_data, block_result in zip(TRACKING_BLOCKS, data, episodes.blocks):
+            plant = int(np.sum(np.asarray(block.states) < N_STATE))
+            parts.append(certify(block_data, block_result.K[..., :plant]))
+        by_channel = {name: np.stack([np.asarray(getattr(c, name)) for c in parts]) for name in Certificate._fields[:5]}
+        low, high = by_channel["low"].max(axis=0), by_channel["high"].max(axis=0)
+        combined = {
+            "abscissa": by_channel["abscissa"].max(axis=0),
+            "low": low,
+            "high": high,
+            "verdict": np.where(high < 0, Verdict.STABLE, np.where(low > 0, Verdict.UNSTABLE, Verdict.UNDECIDED)),
+            "status": by_channel["status"].max(axis=0),
+        }
+    else:
+        whole = certify(data, episodes.K[..., :N_STATE])
+        combined = {name: np.asarray(getattr(whole, name)) for name in Certificate._fields[:5]}
+        by_channel = None
+    order = np.argsort(gammas)
+    grid = Certificate(*(combined[name][:, order] for name in Certificate._fields[:5]), stats=None)
+    found = gamma_critical_from_data(gammas[order], grid)
+    exact = oracle.critical_discount(s.A, s.B, s.C, s.Q, s.R)
+    return {
+        **combined,
+        "channels": by_channel,
+        "gamma_critical": {name: np.asarray(getattr(found, name)) for name in found._fields},
+        "gamma_critical_oracle": np.asarray(exact),
+    }
+
+
+def _learn_regulator(s: Scenario, key) -> dict:
+    """The output regulator (law 9) learned from each follower's own episodes (DESIGN §7), and its oracle.
+
+    :func:`rfjax.learn_output_regulator` with its default data (its own episodes, recorded
+    at γ = [1, 0]); the references: the undiscounted CARE gain of (A, B, Cᵀ Q C, R) and
+    the (Π, Γ) of :func:`rfjax.oracle.regulator_equations`.
+    """
+    import jax
+
+    from rfjax import learn_output_regulator, oracle
+
+    result, _ = learn_output_regulator(s.params, key=key, Q=s.Q, R=s.R)
+    Q_bar = np.swapaxes(s.C, -1, -2) @ s.Q @ s.C
+    K_f = np.asarray(oracle.discounted_lqr(s.A, s.B, Q_bar, s.R, 0.0)[1])
+    Pi, Gamma = (np.asarray(M) for M in oracle.regulator_equations(s.A, s.B, s.C))
+    return {"result": jax.tree.map(np.asarray, result), "K_f": K_f, "Pi": Pi, "Gamma": Gamma}
 
 
 def _learn_single_flight(s: Scenario, values, key):
