@@ -142,10 +142,14 @@ def compute(scenario: Scenario, values, stages) -> Results:
     K_star = oracle["K"][:, 0]
     gains = np.stack([episodes.K[:, 0], single.K[:, 0], single_channels.K[:, 0], K_star, _regulator_gain(scenario, K_star),
                       np.asarray(regulator["result"].K)])  # fmt: skip
-    flights, E = _fly(scenario, values, gains)
+    # The gains learned at every γ fly in the same call as the controllers (one compiled flight).
+    flown, E = _fly(scenario, values, np.concatenate([gains, np.moveaxis(episodes.K, 1, 0)]))
+    flights, gamma_flights = (
+        jax.tree.map(lambda x, part=part: x[part], flown) for part in (slice(0, len(gains)), slice(len(gains), None))
+    )
+    E = E[: len(gains)]
     second, _ = _fly(scenario, values, gains[[CONTROLLERS.index(c) for c in SECOND_MANOEUVRE_CONTROLLERS]],
                      leader0=np.asarray(SECOND_LEADER0))  # fmt: skip
-    gamma_flights, _ = _fly(scenario, values, np.moveaxis(episodes.K, 1, 0))
     stages.end("flight")
     return Results(
         gammas, oracle, tradeoff, episodes, single, single_channels, single_info, flights, gains, {"E": E}, second,
