@@ -54,7 +54,14 @@ from .learner import (
     learn,
 )
 
-__all__ = ["RegulatorResult", "RegulatorStats", "follower_data", "learn_regulator", "solution_basis"]
+__all__ = [
+    "RegulatorResult",
+    "RegulatorStats",
+    "follower_data",
+    "learn_regulator",
+    "regulator_from_data",
+    "solution_basis",
+]
 
 
 class RegulatorStats(NamedTuple):
@@ -358,16 +365,31 @@ def learn_regulator(
         K0 = jnp.zeros(R.shape[-1:] + (n,))
     if jnp.shape(K0)[-2:] != (R.shape[-1], n):
         raise ValueError(f"K0: must be [..., m, n] = [..., {R.shape[-1]}, {n}], got {jnp.shape(K0)}")
+    return regulator_from_data(
+        data, C, C_s, Q, R, jnp.asarray(K0, jnp.float64), start_index=start_index, zero_index=int(zeros[0]),
+        max_iters=max_iters, tol=tol, accuracy=accuracy,
+    )  # fmt: skip
+
+
+def regulator_from_data(
+    data: BellmanData, C, C_s, Q, R, K0, *, start_index, zero_index: int, max_iters: int, tol, accuracy
+) -> RegulatorResult:
+    """:func:`learn_regulator` without its checks, usable inside ``jax.jit`` (and ``shard_map``).
+
+    The discount factors' positions in the data are given, not read: ``zero_index`` (γ = 0) and
+    ``start_index`` (the start's γ > 0, from K0; or None to start the undiscounted policy
+    iteration from K0 itself). Arguments as checked by :func:`learn_regulator`.
+    """
     x_data = follower_data(data, C, Q)
-    axis = len(batch)
+    axis = data.max_abs_state.ndim
     options = dict(max_iters=max_iters, tol=tol, accuracy=accuracy)
     # The learner's own compiled call, shared by the start and the gain (same shapes).
     start = None
     if start_index is not None:
         start = _squeeze_gamma(learn(_take_gamma(x_data, start_index), R, K0, **options), axis)
         K0 = start.K
-    gain = _squeeze_gamma(learn(_take_gamma(x_data, int(zeros[0])), R, jnp.asarray(K0, jnp.float64), **options), axis)
-    undiscounted = jax.tree.map(lambda x: jnp.squeeze(x, axis) if x.ndim > axis else x, _take_gamma(data, int(zeros[0])))
+    gain = _squeeze_gamma(learn(_take_gamma(x_data, zero_index), R, K0, **options), axis)
+    undiscounted = jax.tree.map(lambda x: jnp.squeeze(x, axis) if x.ndim > axis else x, _take_gamma(data, zero_index))
     start_status = start.status if start is not None else jnp.zeros_like(gain.status)
     Pi, Gamma, stats, status = _regulators(
         undiscounted, C, C_s, Q, R, gain, start_status, jnp.asarray(accuracy, jnp.float64)

@@ -1,10 +1,13 @@
-"""The Monte Carlo sweep (``rfjax sweep``): an independent recomputation of a small sweep,
-resume after SIGKILL and after damaged chunk files, determinism whatever the chunk size and device count, multi-host
-slices and their merge, and the bad options.
+"""The Monte Carlo sweep (``rfjax sweep``): an independent recomputation of a small sweep
+(the certificate from data and γ_c from data included; the learned regulator on a smaller
+one), resume after SIGKILL and after damaged chunk files, determinism whatever the chunk
+size and device count, multi-host slices and their merge, and the bad options.
 
 Cost: one compile of the sweep's step in this process (shared with the subprocesses
 through a persistent compilation cache), one of the 2-device step in a subprocess, one
-of ``learn_tracking`` for the reference. Every sweep here is 3 draws x 2 followers x 2 γ.
+of ``learn_tracking`` and ``certify`` for the reference; one of the step with the
+regulator and of ``learn_output_regulator`` for its check. Every sweep here is 3 draws
+x 2 followers x 2 γ, the regulator's 2 draws.
 """
 
 from __future__ import annotations
@@ -30,10 +33,12 @@ from jax.experimental.compilation_cache import compilation_cache
 import rfjax.cli as cli
 from rfjax import rotorcraft, sweep
 from rfjax._defaults import GAMMA_MAX
+from rfjax.certificate import certify
 from rfjax.formation import leader_matrices
 from rfjax.learner import status_name
+from rfjax.output_regulation import learn_output_regulator
 from rfjax.rotorcraft import N_STATE
-from rfjax.tracking import PAPER_Q, PAPER_R, learn_tracking
+from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_BLOCKS, learn_tracking
 
 GAMMAS = (3.0, 12.0)  # straddles the γ_c of slow-attitude followers (≈ 5-15)
 SMALL = ["--draws", "3", "--followers", "2", "--gammas", "3,12", "--seed", "1", "--quiet"]
@@ -84,6 +89,15 @@ def snapshot(folder) -> dict:
 
 
 @pytest.fixture(scope="module")
+def learned(reference):
+    """learn_tracking on each draw of the small sweep alone, through the public entry point: {d: (result, data)}."""
+    params_key, data_key = sweep.sweep_keys(1)
+    values = np.asarray(rotorcraft.sample(params_key, 3, 2).stack())
+    return {d: learn_tracking(rotorcraft.RotorcraftParams.from_array(values[d]), GAMMAS, key=jax.random.fold_in(data_key, d))
+            for d in range(3)}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
 def reference(tmp_path_factory, cache):
     """The small sweep, uninterrupted, in this process (chunks of 2: [0, 1], [2])."""
     out = tmp_path_factory.mktemp("reference") / "sweep"
@@ -96,15 +110,20 @@ def test_columns_and_summary(reference):
     rows = read_rows(reference)
     assert len(rows) == 3 * 2 * 2
     required = ["draw", "follower", "config", "gamma", *rotorcraft.PARAM_NAMES, "gamma_critical", "gamma_bound",
-                "learned_stable", "oracle_stable", "gain_rel_error", "bias", "iterations", "status"]  # fmt: skip
+                "learned_stable", "oracle_stable", "gain_rel_error", "bias", "iterations", "status", "data_abscissa",
+                "data_abscissa_low", "data_abscissa_high", "data_stable", "gamma_critical_from_data",
+                "gamma_critical_from_data_low", "gamma_critical_from_data_high"]  # fmt: skip
     assert set(required) <= set(rows[0])
+    assert not set(sweep.REGULATOR_COLUMNS) & set(rows[0]), "the regulator's columns only with --regulator"
     assert len({(r["draw"], r["follower"], r["gamma"]) for r in rows}) == len(rows)
     summary = json.loads((reference / sweep.SUMMARY).read_text())
     assert summary["rows"] == 12 and summary["draws"] == 3 and summary["followers"] == 6
     assert sum(summary["status_counts"].values()) == 12
     timings = summary["timings"]
     assert timings["draws_per_second"] > 0 and timings["peak_rss_mb"] > 0 and len(timings["sessions"]) == 1
-    for name in ("stable_vs_ratio", "bound_vs_critical", "bias_vs_gamma", "gain_error", "critical_vs_params"):
+    assert "regulator" not in summary and not (reference / "regulator.png").exists()
+    for name in ("stable_vs_ratio", "bound_vs_critical", "bias_vs_gamma", "gain_error", "critical_vs_params",
+                 "critical_from_data"):  # fmt: skip
         assert (reference / f"{name}.png").stat().st_size > 1000
 
 
@@ -129,15 +148,14 @@ def _bias(A, B, C, K_f, K_s):
     return np.linalg.norm((C @ Pi - C_s) @ sweep.BIAS_LEADER_STATE)
 
 
-def test_against_independent_computation(reference):
+def test_against_independent_computation(reference, learned):
     """Every column recomputed per problem: scipy for the oracle, learn_tracking alone for the learner."""
     rows = read_rows(reference)
-    params_key, data_key = sweep.sweep_keys(1)
+    params_key, _ = sweep.sweep_keys(1)
     params = rotorcraft.sample(params_key, 3, 2)
     values = np.asarray(params.stack())  # [3, 2, 18]
     A, B, C = (np.asarray(x) for x in rotorcraft.matrices(params))
-    learned = {d: learn_tracking(rotorcraft.RotorcraftParams.from_array(values[d]), GAMMAS,
-                                 key=jax.random.fold_in(data_key, d))[0] for d in range(3)}  # fmt: skip
+    learned = {d: learned[d][0] for d in learned}
     finite_seen = 0
     for row in rows:
         d, f, g = int(row["draw"]), int(row["follower"]), GAMMAS.index(float(row["gamma"]))
@@ -177,6 +195,115 @@ def test_against_independent_computation(reference):
         else:
             assert row["bias"] == "nan"
     assert finite_seen > 0, "the small sweep should contain a follower with a finite γ_c"
+
+
+def test_certificate_against_independent_computation(reference, learned):
+    """The certificate columns: rfjax.certify per channel on learn_tracking's own data, and the true eigenvalues.
+
+    The follower's abscissa is the channels' largest (a block-diagonal K_f on a block-diagonal
+    plant); its verdict is never wrong; γ_c from data brackets the exact γ_c (scipy's gains
+    either side of the estimate) and is within 2 % of it; beyond the grid where γ_c is.
+    """
+    rows = read_rows(reference)
+    params_key, _ = sweep.sweep_keys(1)
+    A, B, C = (np.asarray(x) for x in rotorcraft.matrices(rotorcraft.sample(params_key, 3, 2)))
+    by_draw = {}
+    for d, (result, data) in learned.items():
+        channels = []
+        for block, part, block_data in zip(TRACKING_BLOCKS, result.blocks, data):
+            s = sum(1 for i in block.states if i < N_STATE)  # the block's plant states lead it
+            channels.append(certify(block_data, part.K[..., :s]))
+        by_draw[d] = channels
+    checked = 0
+    for row in rows:
+        d, f, g = int(row["draw"]), int(row["follower"]), GAMMAS.index(float(row["gamma"]))
+        a, b, c = A[d, f], B[d, f], C[d, f]
+        K = np.asarray(learned[d][0].K[f, g])
+        truth = _abscissa(a, b, K[:, :N_STATE])
+        estimate = max(float(cert.abscissa[f, g]) for cert in by_draw[d])
+        low, high = (max(float(getattr(cert, k)[f, g]) for cert in by_draw[d]) for k in ("low", "high"))
+        assert float(row["data_abscissa"]) == pytest.approx(estimate, abs=1e-9)
+        assert float(row["data_abscissa_low"]) == pytest.approx(low, abs=1e-9)
+        assert float(row["data_abscissa_high"]) == pytest.approx(high, abs=1e-9)
+        assert abs(estimate - truth) < 1e-3 and low < truth < high
+        assert row["data_stable"] == ("true" if high < 0 else "false" if low > 0 else "undecided")
+        assert row["data_stable"] != "undecided" and (row["data_stable"] == "true") == (truth < 0)  # decided, right
+        # γ_c from data: the exact loop (scipy) is Hurwitz 2 % below the estimate and not 2 % above.
+        found = float(row["gamma_critical_from_data"])
+        gamma_c = float(row["gamma_critical"])
+        assert float(row["gamma_critical_from_data_low"]) <= gamma_c <= float(row["gamma_critical_from_data_high"])
+        if np.isfinite(gamma_c) and gamma_c < max(GAMMAS):
+            below, above = (_abscissa(a, b, _oracle(a, b, c, found * x)[0]) for x in (0.98, 1.02))
+            assert below < 0 < above
+            assert found == pytest.approx(gamma_c, rel=0.02)
+            checked += 1
+        else:
+            assert np.isinf(found) and np.isinf(float(row["gamma_critical_from_data_high"]))  # beyond the grid
+    assert checked > 0, "the small sweep should contain a follower with γ_c inside the grid"
+    summary = json.loads((reference / sweep.SUMMARY).read_text())
+    cert, from_data = summary["certificate"], summary["gamma_critical_from_data"]
+    assert cert["wrong_verdicts"] == 0 and cert["verdict_counts"]["undecided"] == 0
+    assert cert["bracket_contains_true_abscissa"] == cert["rows"] == len(rows)
+    assert from_data["within_tolerance_inside_grid"] == 1.0 and from_data["followers_inside_grid"] == checked // 2
+    assert from_data["beyond_grid_agreement"] == 1.0
+
+
+def _regulator_oracle(A, B, C):
+    """Undiscounted K_f and (Π, Γ) of eq. (8) by scipy and numpy, independent of rfjax.oracle."""
+    A_s, C_s = (np.asarray(x) for x in leader_matrices(np.float64))
+    P = sla.solve_continuous_are(A, B, C.T @ PAPER_Q @ C, PAPER_R)
+    K_f = -np.linalg.solve(PAPER_R, B.T @ P)
+    n, m, r = A.shape[0], B.shape[1], A_s.shape[0]
+    # A Π + B Γ = Π A_s, C Π = C_s, in vec (column-major) form
+    top = np.hstack([np.kron(np.eye(r), A) - np.kron(A_s.T, np.eye(n)), np.kron(np.eye(r), B)])
+    bottom = np.hstack([np.kron(np.eye(r), C), np.zeros((C.shape[0] * r, m * r))])
+    rhs = np.concatenate([np.zeros(n * r), C_s.reshape(-1, order="F")])
+    solution = np.linalg.lstsq(np.vstack([top, bottom]), rhs, rcond=None)[0]
+    return K_f, solution[: n * r].reshape(n, r, order="F"), solution[n * r :].reshape(m, r, order="F")
+
+
+@pytest.fixture(scope="module")
+def regulator_sweep(tmp_path_factory, cache):
+    """A sweep with --regulator: 2 draws of the small sweep, in chunks of 1 and of 2."""
+    outs = [tmp_path_factory.mktemp("regulator") / f"chunk{k}" for k in (1, 2)]
+    with pytest.MonkeyPatch.context() as mp:
+        for k, out in zip((1, 2), outs):
+            assert main(mp, *SMALL, "--draws", 2, "--regulator", "--chunk", k, "--out", out, "--compile-cache", cache) == 0
+    return outs
+
+
+def test_regulator_against_the_oracle(regulator_sweep, reference):
+    """The regulator's columns: learn_output_regulator alone on the draw's own key, scipy for the oracle."""
+    out, other = regulator_sweep
+    assert (out / sweep.RESULTS).read_bytes() == (other / sweep.RESULTS).read_bytes()  # whatever the chunks
+    rows = read_rows(out)
+    assert set(sweep.REGULATOR_COLUMNS) <= set(rows[0]) and len(rows) == 2 * 2 * 2
+    # The rest of each row is that of the sweep without the regulator.
+    plain = read_rows(reference)
+    assert [{k: r[k] for k in plain[0]} for r in rows] == plain[: len(rows)]
+    params_key, data_key = sweep.sweep_keys(1)
+    params = rotorcraft.sample(params_key, 2, 2)
+    A, B, C = (np.asarray(x) for x in rotorcraft.matrices(params))
+    values = np.asarray(params.stack())
+    for d in range(2):
+        alone, _ = learn_output_regulator(rotorcraft.RotorcraftParams.from_array(values[d]),
+                                          key=sweep.regulator_key(data_key, d))  # fmt: skip
+        for f in range(2):
+            row = next(r for r in rows if (int(r["draw"]), int(r["follower"])) == (d, f))
+            K_f, Pi, Gamma = _regulator_oracle(A[d, f], B[d, f], C[d, f])
+            for name, value, exact in (("gain", alone.K_f, K_f), ("pi", alone.Pi, Pi), ("gamma", alone.Gamma, Gamma)):
+                error = np.linalg.norm(np.asarray(value[f]) - exact) / np.linalg.norm(exact)
+                assert float(row[f"regulator_{name}_error"]) == pytest.approx(error, rel=1e-3, abs=1e-12)
+                assert error < (1e-7 if name == "gain" else 1e-6)
+            law = np.asarray(alone.K[f])
+            assert _abscissa(A[d, f], B[d, f], law[:, :N_STATE]) < 0
+            bias = _bias(A[d, f], B[d, f], C[d, f], law[:, :N_STATE], law[:, N_STATE:])
+            assert float(row["regulator_bias"]) == pytest.approx(bias, rel=1e-3, abs=1e-12) and bias < 1e-6
+            assert row["regulator_status"] == status_name(alone.status[f]) == "converged"
+    summary = json.loads((out / sweep.SUMMARY).read_text())["regulator"]
+    assert summary["followers"] == 4 and summary["status_counts"]["converged"] == 4
+    assert summary["gain_error"]["max"] < 1e-7 and summary["bias"]["max"] < 1e-6
+    assert (out / "regulator.png").stat().st_size > 1000
 
 
 def test_chunk_size_does_not_change_results(reference, tmp_path, monkeypatch, cache):
@@ -288,6 +415,8 @@ def test_two_devices_match_one(reference, tmp_path, cache):
         (["--seed", "2"], "--out"),  # a fresh sweep into a directory that holds one
         (["--seed", "2", "--resume"], "seed: 1 there, 2 now"),
         (["--draws", "4", "--resume"], "draws"),
+        (["--regulator", "--resume"], "regulator: False there, True now"),  # part of the fingerprint
+        (["--learner", "blocks"], "--learner"),
     ],
 )
 def test_bad_options_exit_2_and_touch_nothing(reference, monkeypatch, capsys, args, message):
@@ -313,7 +442,12 @@ def test_the_library_names_its_parameters_not_flags(reference):
 
 
 @pytest.mark.parametrize(
-    "text, message", [("draws = 3\nspeed = 2\n", "unknown key 'speed'"), ("draws = [", "not valid TOML")]
+    "text, message",
+    [
+        ("draws = 3\nspeed = 2\n", "unknown key 'speed'"),
+        ("draws = [", "not valid TOML"),
+        ('regulator = "yes"\n', "--regulator: must be true or false"),
+    ],
 )
 def test_bad_toml_exit_2(tmp_path, monkeypatch, capsys, text, message):
     config = tmp_path / "sweep.toml"

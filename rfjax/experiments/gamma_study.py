@@ -4,7 +4,10 @@ For every random formation (--draws of --followers rotorcraft each), every follo
 every discount factor of --gammas: the gain learned from data (Algorithm 1, one
 exploration trajectory per follower for the whole grid), the oracle gain, the stability
 of A + B K_f for both, the exact critical discount γ_c, the printed bound γ* (eq. 20),
-the steady-state bias, the gain error, the iterations and the learner's status.
+the steady-state bias, the gain error, the iterations and the learner's status; from the
+data alone, the certificate of each learned K_f (its abscissa, bracket and verdict) and
+γ_c from data. --regulator adds each follower's learned output regulator (its own
+flight; about 0.16 s per follower more) against the oracle.
 
 Writes OUT/results.csv (one row per draw, follower and γ), OUT/summary.json and the
 plots; OUT/chunks/ holds one file per finished chunk, so --resume after a kill, even
@@ -17,6 +20,7 @@ writing into the shared --out; process 0 merges. Options come from flags or --co
 examples:
   rfjax sweep                                   # the default study into runs/gamma-study
   rfjax sweep --draws 50 --gammas logspace:1:32:4 --out runs/small
+  rfjax sweep --draws 50 --regulator --out runs/small-regulator
   rfjax sweep --resume --out runs/gamma-study   # continue after a kill
   rfjax sweep --shard 0/2 --out runs/part0      # host 0 of 2 (host 1: --shard 1/2)
   rfjax sweep --merge runs/part0,runs/part1 --out runs/gamma-study
@@ -91,6 +95,12 @@ def _optional_count(flag: str, value) -> int | None:
     return None if value is None else nonnegative_int(flag, value)
 
 
+def _boolean(flag: str, value) -> bool:
+    if not isinstance(value, bool):
+        raise UsageError(f"{flag}: must be true or false, got {value!r}")
+    return value
+
+
 def _text(flag: str, value) -> str:
     if not isinstance(value, str):
         raise UsageError(f"{flag}: must be a string, got {value!r}")
@@ -131,6 +141,13 @@ OPTIONS = [
         + ", ".join(f"{n} for {k}" for k, n in sweep.LEARNER_EPISODES.items())
         + ")",
         _optional_positive_int,
+    ),
+    Option(
+        "regulator",
+        bool,
+        DEFAULTS.regulator,
+        "also learn each follower's output regulator from a flight of its own, against the oracle (about 0.16 s a follower)",
+        _boolean,
     ),
     Option("noise_scale", float, DEFAULTS.noise_scale, "RMS of the exploration on every input", positive_float),
     Option("max_iters", int, DEFAULTS.max_iters, "policy-iteration cap", positive_int),
@@ -330,7 +347,8 @@ def _start_jax(cpu_devices: int, cache: str) -> None:
 
 
 def _report(summary: dict, out: Path) -> None:
-    stab, gc = summary["stability"], summary["gamma_critical"]
+    stab, gc, cert = summary["stability"], summary["gamma_critical"], summary["certificate"]
+    from_data = summary["gamma_critical_from_data"]
     rate, rss = summary["timings"]["draws_per_second"], summary["timings"]["peak_rss_mb"]
     print(
         f"{summary['draws']} draws, {summary['rows']} rows -> {out / sweep.RESULTS}\n"
@@ -339,8 +357,21 @@ def _report(summary: dict, out: Path) -> None:
         f"  learned gain unstable: {stab['learned_unstable_below_critical']} of {stab['rows_below_critical']} rows "
         f"below γ_c, {stab['learned_unstable_above_critical']} of {stab['rows_above_critical']} above; "
         f"status {summary['status_counts']}\n"
+        f"  certificate from data: {cert['wrong_verdicts']} wrong verdicts, {cert['verdict_counts']['undecided']} "
+        f"undecided of {cert['rows']} rows; γ_c from data within {from_data['tolerance']:.0%} for "
+        f"{_percent(from_data['within_tolerance_inside_grid'])} of {from_data['followers_inside_grid']} followers "
+        f"with γ_c inside the grid\n"
         f"  {rate:.3g} draws/s, peak RSS {rss if rss is None else round(rss)} MB"
     )
+    if "regulator" in summary:
+        reg = summary["regulator"]
+        print(f"  learned regulator: max errors K_f {reg['gain_error'].get('max', float('nan')):.2g}, "
+              f"Π {reg['pi_error'].get('max', float('nan')):.2g}, Γ {reg['gamma_error'].get('max', float('nan')):.2g}; "
+              f"bias max {reg['bias'].get('max', float('nan')):.2g} m; status {reg['status_counts']}")  # fmt: skip
+
+
+def _percent(x) -> str:
+    return "n/a" if x is None else f"{x:.0%}"
 
 
 # ---- plots ---------------------------------------------------------------------------
@@ -360,7 +391,8 @@ def plot_all(stage: Path, manifest: dict, cols: dict, summary: dict) -> None:
         ("bias_vs_gamma.png", _bias_vs_gamma),
         ("gain_error.png", _gain_error),
         ("critical_vs_params.png", _critical_vs_params),
-    ):
+        ("critical_from_data.png", _critical_from_data),
+    ) + ((("regulator.png", _regulator),) if "regulator_status" in cols else ()):
         fig = draw(plt, cols, gammas, manifest)
         fig.savefig(stage / name, dpi=120, bbox_inches="tight")
         plt.close(fig)
@@ -461,4 +493,46 @@ def _critical_vs_params(plt, cols, gammas, manifest):
                 ylabel=f"fraction with finite γ_c (≤ {manifest['config']['gamma_max']:g})")  # fmt: skip
     axes[2].set(xlabel="its damping ratio -a2 / (2ω)")
     fig.suptitle(f"what drives γ_c: the attitude bandwidth ({(~finite).sum()} of {gc.size} followers have γ_c = ∞)")
+    return fig
+
+
+def _critical_from_data(plt, cols, gammas, manifest):
+    take = slice(None, None, len(gammas))
+    exact, found = cols["gamma_critical"][take], cols["gamma_critical_from_data"][take]
+    low, high = cols["gamma_critical_from_data_low"][take], cols["gamma_critical_from_data_high"][take]
+    first, last = min(gammas), max(gammas)
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    inside = np.isfinite(exact) & np.isfinite(found)
+    if inside.any():
+        lower = np.clip(found[inside] - low[inside], 0.0, None)
+        upper = np.clip(high[inside] - found[inside], 0.0, None)
+        ax.errorbar(exact[inside], found[inside], yerr=[lower, upper], fmt="o", ms=3, alpha=0.5, elinewidth=0.6,
+                    label=f"{inside.sum()} followers: estimate and bracket")  # fmt: skip
+    # Followers the data put beyond the grid: drawn at its top, at their exact γ_c (the last grid γ where inf).
+    beyond = np.isinf(found)
+    shown = np.where(np.isfinite(exact[beyond]), exact[beyond], last)
+    ax.scatter(shown, np.full(shown.size, last * 1.15), marker="^", s=10, color="C3",
+               label=f"{beyond.sum()} 'beyond the grid' from data (γ_c = ∞ at the right edge)")  # fmt: skip
+    ax.plot([first, last], [first, last], color="grey", lw=0.8, label="γ_c from data = γ_c")
+    for g in gammas:
+        ax.axhline(g, color="grey", lw=0.3, ls=":")
+    ax.set(xscale="log", yscale="log", xlabel="exact critical discount γ_c (oracle)",
+           ylabel="γ_c from data (certified grid gains, refined)",
+           title="γ_c from the flight data against the model's")  # fmt: skip
+    ax.legend(fontsize=7)
+    return fig
+
+
+def _regulator(plt, cols, gammas, manifest):
+    take = slice(None, None, len(gammas))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, label in (("regulator_gain_error", "K_f"), ("regulator_pi_error", "Π"), ("regulator_gamma_error", "Γ"),
+                       ("regulator_bias", "bias [m]")):  # fmt: skip
+        value = cols[key][take]
+        value = np.log10(np.clip(value[np.isfinite(value)], 1e-16, None))
+        if value.size:
+            ax.hist(value, bins=30, histtype="step", label=f"{label} (max {10 ** value.max():.2g})")
+    ax.set(xlabel="log10 of the relative error against the oracle, or of the bias ‖E ς‖ [m]", ylabel="followers",
+           title="learned output regulator (law 9) against the model's")  # fmt: skip
+    ax.legend(fontsize=7)
     return fig

@@ -5,7 +5,9 @@ every discount factor γ of a grid, the sweep records the gain learned from data
 Algorithm 1 (one exploration trajectory per follower serves the whole grid), the oracle
 gain of the discounted ARE, the closed-loop stability of A + B K_f for both, the exact
 critical discount γ_c, the printed bound γ* (eq. 20), the steady-state bias, the gain
-error, the iterations and the status.
+error, the iterations and the status; from the data alone, the certificate of each
+learned gain (:mod:`rfjax.certificate`) and γ_c from data; with ``regulator``, each
+follower's learned output regulator (:mod:`rfjax.regulator`) against the oracle.
 
 Where each part lives: :mod:`.config` (what determines the results), :mod:`.step` (what
 one draw computes), :mod:`.store` (the files on disk: manifest, chunks, resume and merge),
@@ -21,8 +23,10 @@ from .config import log_spaced as log_spaced
 from .driver import peak_rss_mb as peak_rss_mb
 from .driver import run as run
 from .step import BIAS_LEADER_STATE as BIAS_LEADER_STATE
+from .step import REFINE_STEPS as REFINE_STEPS
 from .step import DrawResults as DrawResults
 from .step import evaluate_draw as evaluate_draw
+from .step import regulator_key as regulator_key
 from .step import step_function as step_function
 from .step import sweep_keys as sweep_keys
 from .store import CHUNKS as CHUNKS
@@ -37,7 +41,10 @@ from .store import draw_slice as draw_slice
 from .store import load as load
 from .store import prepare as prepare
 from .store import record_session as record_session
+from .table import GAMMA_CRITICAL_TOLERANCE as GAMMA_CRITICAL_TOLERANCE
 from .table import RATIO_BINS as RATIO_BINS
+from .table import REGULATOR_COLUMNS as REGULATOR_COLUMNS
+from .table import VERDICT_BAND as VERDICT_BAND
 from .table import finish as finish
 from .table import rows as rows
 from .table import summarise as summarise

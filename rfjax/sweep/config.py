@@ -36,6 +36,7 @@ class Shape(NamedTuple):
     episodes: int
     max_iters: int
     learner: str = "channels"  # "channels" (four decoupled channels) or "full" (the 290-unknown problem)
+    regulator: bool = False  # learn each follower's output regulator too (its own data, rfjax.regulator)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,10 +58,13 @@ class SweepConfig:
     tol: float = DEFAULT_TOL
     gamma_max: float = GAMMA_MAX  # γ_c = inf means Hurwitz up to this γ
     learner: str = "channels"  # structure of the learner: see rfjax.tracking.learn_tracking
+    regulator: bool = False  # also learn each follower's output regulator from its own data (costly)
 
     def __post_init__(self):
         if self.learner not in STRUCTURES:
             raise ValueError(f"--learner: must be one of {', '.join(STRUCTURES)}, got {self.learner!r}")
+        if not isinstance(self.regulator, bool):
+            raise ValueError(f"--regulator: must be true or false, got {self.regulator!r}")
         if self.episodes is None:  # resolved here, so that the fingerprint holds the number used
             object.__setattr__(self, "episodes", LEARNER_EPISODES[self.learner])
         rows, need = self.episodes * self.intervals, max(problem_sizes(self.learner))  # rows the largest problem needs
@@ -72,7 +76,10 @@ class SweepConfig:
 
     @property
     def shape(self) -> Shape:
-        return Shape(self.followers, self.steps_per_interval, self.intervals, self.episodes, self.max_iters, self.learner)
+        return Shape(
+            self.followers, self.steps_per_interval, self.intervals, self.episodes, self.max_iters, self.learner,
+            self.regulator,
+        )  # fmt: skip
 
     def as_dict(self) -> dict:
         out = dataclasses.asdict(self)

@@ -5,6 +5,8 @@ Reproducibility. Draw ``d`` depends only on the seed and ``d``: with
 ``rotorcraft.sample_draws(params_key, [d], followers)`` and its data those of
 ``learn_tracking(<those followers>, gammas, key=jax.random.fold_in(data_key, d))``
 (equal to the last bit up to rounding: a batch of other size compiles differently).
+With the regulator on, its data are those of
+``output_regulation.collect_regulator(<those followers>, Q, key=regulator_key(data_key, d))``.
 Every draw goes through the same compiled step, one draw per device per call, so its
 results are bit-identical whichever chunk size, resume, slice or device count computes it.
 """
@@ -21,10 +23,14 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .. import oracle
+from .._vech import vech_size
 from ..blocks import learn_blocks
+from ..certificate import Certificate, GammaCritical, Verdict, _certify, _gamma_critical, _refine
 from ..data import DataSettings
-from ..formation import N_REF
-from ..learner import learn
+from ..formation import N_REF, leader_matrices
+from ..learner import DEFAULT_ACCURACY, default_rank_rtol, learn
+from ..output_regulation import GAMMA_START, REGULATOR_SETTINGS
+from ..regulator import regulator_from_data
 from ..rollout import collect_problems
 from ..rotorcraft import N_INPUT, N_STATE, matrices, sample_draws
 from ..tracking import TRACKING_BLOCKS, random_initial_states
@@ -34,6 +40,8 @@ from .config import Shape, SweepConfig
 # positions and yaw do not enter (their columns of E vanish when a4 = 0), the leader
 # velocity (10, 10, 4) m/s and yaw rate 0 do. bias = ‖E ς‖₂ in metres.
 BIAS_LEADER_STATE = np.array([0.0, 0.0, 0.0, 0.0, 10.0, 10.0, 4.0, 0.0])
+# Steps of regula falsi that narrow the data's bracket of γ_c (certificate.refine_gamma_critical).
+REFINE_STEPS = 3
 
 
 class DrawResults(NamedTuple):
@@ -56,12 +64,31 @@ class DrawResults(NamedTuple):
     rank: jax.Array  # [F, G] numerical rank of the Bellman regressor
     cond: jax.Array  # [F, G] condition number of the column-scaled regressor (estimated when clearly full rank)
     error_estimate: jax.Array  # [F, G] the learner's estimate of the relative gain error, from the data
+    # The certificate from data (rfjax.certificate) of the learned K_f, and γ_c from data.
+    data_abscissa: jax.Array  # [F, G] max Re λ(A + B K_f) estimated from the data (NaN: data not finite)
+    data_abscissa_low: jax.Array  # [F, G] the bracket: low < max Re λ < high (±inf: no test decides)
+    data_abscissa_high: jax.Array  # [F, G]
+    data_verdict: jax.Array  # [F, G] certificate.Verdict code
+    gamma_critical_from_data: jax.Array  # [F] estimate (inf: beyond the grid)
+    gamma_critical_from_data_low: jax.Array  # [F] the bracket of γ_c from data
+    gamma_critical_from_data_high: jax.Array  # [F]
+    # The learned output regulator (rfjax.regulator) against the oracle; NaN (status -1) when off.
+    regulator_gain_error: jax.Array  # [F] ‖K_f - K_f*‖_F / ‖K_f*‖_F, K_f* the undiscounted CARE gain
+    regulator_pi_error: jax.Array  # [F] ‖Π - Π*‖_F / ‖Π*‖_F, Π* of the regulator equations (8)
+    regulator_gamma_error: jax.Array  # [F] ‖Γ - Γ*‖_F / ‖Γ*‖_F
+    regulator_bias: jax.Array  # [F] ‖E ς‖₂ of law (9) at BIAS_LEADER_STATE [m] (NaN when its loop is unstable)
+    regulator_status: jax.Array  # [F] learner Status code of the regulator (-1 when off)
 
 
 def sweep_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     """``(params_key, data_key)`` of a sweep: draw ``d`` uses ``params_key`` and ``fold_in(data_key, d)``."""
     k_params, k_data = jax.random.split(jax.random.PRNGKey(seed))
     return k_params, k_data
+
+
+def regulator_key(k_data: jax.Array, draw) -> jax.Array:
+    """The key of draw ``draw``'s regulator data: a fold of its tracking data's key, so chunks do not matter."""
+    return jax.random.fold_in(jax.random.fold_in(k_data, draw), 1)
 
 
 def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, shape: Shape) -> DrawResults:
@@ -118,6 +145,99 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
         rank=learned.stats.rank,
         cond=learned.stats.cond,
         error_estimate=learned.stats.error_estimate,
+        **_certificate_fields(data, learned, gammas, blocks, R),
+        **_regulator_fields(draw, k_data, params, system, Q, R, noise_scale, tol, shape),
+    )
+
+
+def _certificate_fields(data, learned, gammas, blocks, R) -> dict:
+    """The certificate of every learned K_f [F, G] and γ_c from data [F], as DrawResults fields.
+
+    Each problem is certified on its plant's own states: with the channel learner, each
+    channel on its block's data (the plant states lead each block), and since the learned
+    K_f is block diagonal on a block-diagonal plant, the spectrum of A + B K_f is the union
+    of the channels'. So the follower's abscissa and its bracket are the channels' largest,
+    its verdict stable when every channel is and unstable when one is; its γ_c is the
+    smallest channel's, and so are both ends of its bracket.
+    """
+    order = jnp.argsort(gammas)  # γ_c from data reads the grid in ascending order
+    ascending = gammas[order]
+    if blocks is None:
+        groups = [(data, learned.K, R, N_STATE)]
+    else:
+        groups = []
+        shapes = [(len(b.states), sum(1 for i in b.states if i < N_STATE)) for b in blocks]
+        for shape in dict.fromkeys(shapes):  # channels of one size certified and refined in one call
+            members = [k for k, sb in enumerate(shapes) if sb == shape]
+            block_data = jax.tree.map(lambda *x: jnp.stack(x, 1), *(data[k] for k in members))  # batch [F, channels]
+            K = jnp.stack([learned.blocks[k].K for k in members], 1)  # [F, channels, G, m_b, n_b]
+            R_b = R[np.asarray(blocks[members[0]].inputs)[:, None], np.asarray(blocks[members[0]].inputs)]
+            groups.append((block_data, K, R_b, shape[1]))
+    certificates, found = [], []
+    for group_data, K, R_g, s in groups:
+        m = K.shape[-2]
+        rtol = default_rank_rtol(group_data.delta_xx.shape[-2], vech_size(s) + m * s)
+        cert = _certify(group_data, K[..., :s], jnp.eye(s), rtol, extra=(K.shape[-3],))
+        sorted_cert = jax.tree.map(lambda x: jnp.take(x, order, axis=-1), cert._replace(stats=None))
+        grid = _gamma_critical(ascending, sorted_cert.verdict, sorted_cert.abscissa)
+        refined = _refine(group_data, R_g, ascending, jnp.take(K, order, axis=-3), sorted_cert.abscissa, grid,
+                          steps=REFINE_STEPS, states=s)  # fmt: skip
+        if blocks is not None:  # [F, channels, ...]: the channels of this group as one more axis
+            certificates.append(jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), cert._replace(stats=None)))
+            found.append(jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), refined))
+        else:
+            certificates.append(jax.tree.map(lambda x: x[None], cert._replace(stats=None)))
+            found.append(jax.tree.map(lambda x: x[None], refined))
+    cert = Certificate(*(jnp.concatenate(parts) if parts[0] is not None else None for parts in zip(*certificates)))
+    found = GammaCritical(*(jnp.concatenate(parts) for parts in zip(*found)))
+    verdict = jnp.where(
+        jnp.all(cert.verdict == Verdict.STABLE, axis=0),
+        Verdict.STABLE,
+        jnp.where(jnp.any(cert.verdict == Verdict.UNSTABLE, axis=0), Verdict.UNSTABLE, Verdict.UNDECIDED),
+    )
+    return dict(
+        data_abscissa=jnp.max(cert.abscissa, axis=0),  # NaN in any channel gives NaN
+        data_abscissa_low=jnp.max(cert.low, axis=0),
+        data_abscissa_high=jnp.max(cert.high, axis=0),
+        data_verdict=verdict.astype(jnp.int32),
+        gamma_critical_from_data=jnp.min(found.estimate, axis=0),
+        gamma_critical_from_data_low=jnp.min(found.low, axis=0),
+        gamma_critical_from_data_high=jnp.min(found.high, axis=0),
+    )
+
+
+def _regulator_fields(draw, k_data, params, system, Q, R, noise_scale, tol, shape: Shape) -> dict:
+    """The learned output regulator of every follower against the oracle, as DrawResults fields [F]."""
+    F = shape.followers
+    names = ("regulator_gain_error", "regulator_pi_error", "regulator_gamma_error", "regulator_bias")
+    if not shape.regulator:
+        return {name: jnp.full(F, jnp.nan) for name in names} | {"regulator_status": jnp.full(F, -1, jnp.int32)}
+    settings = REGULATOR_SETTINGS._replace(noise_scale=noise_scale)
+    n = N_STATE + N_REF
+    k_x0, k_noise = jax.random.split(regulator_key(k_data, draw))  # as collect_regulator splits its key
+    data = collect_problems(
+        system.A, system.B, system.C, jnp.broadcast_to(Q, (F, 4, 4)), jnp.zeros((F, N_INPUT, n)),
+        random_initial_states(k_x0, (F,), settings.episodes), jnp.broadcast_to(jnp.array([GAMMA_START, 0.0]), (F, 2)),
+        k_noise, settings,
+    )  # fmt: skip
+    A, B, C = matrices(params)
+    C_s = leader_matrices(jnp.float64)[1]
+    result = regulator_from_data(
+        data, C, C_s, Q, jnp.broadcast_to(R, (F, N_INPUT, N_INPUT)), jnp.zeros((N_INPUT, N_STATE)), start_index=0,
+        zero_index=1, max_iters=shape.max_iters, tol=tol, accuracy=DEFAULT_ACCURACY,
+    )  # fmt: skip
+    K_f = oracle.discounted_lqr(A, B, jnp.swapaxes(C, -1, -2) @ Q @ C, R, 0.0)[1]
+    Pi, Gamma = oracle.regulator_equations(A, B, C)
+    law = result.K  # law (9) as the augmented gain [K_f, Γ - K_f Π]
+    E = oracle.tracking_bias(A, B, C, law[..., :N_STATE], law[..., N_STATE:])
+    bias = jnp.linalg.norm(E @ jnp.asarray(BIAS_LEADER_STATE), axis=-1)
+    stable = oracle.closed_loop_abscissa(A, B, result.K_f) < 0
+    return dict(
+        regulator_gain_error=oracle.gain_error(result.K_f, K_f),
+        regulator_pi_error=oracle.gain_error(result.Pi, Pi),
+        regulator_gamma_error=oracle.gain_error(result.Gamma, Gamma),
+        regulator_bias=jnp.where(stable, bias, jnp.nan),
+        regulator_status=result.status.astype(jnp.int32),
     )
 
 

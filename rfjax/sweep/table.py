@@ -15,10 +15,22 @@ from .store import RESULTS, SUMMARY, _directories, _sessions, load
 
 # Bins of γ/γ_c for the stability fractions of summary.json.
 RATIO_BINS = (0.0, 0.25, 0.5, 0.75, 0.9, 0.95, 1.0, 1.05, 1.1, 1.25, 1.5, 2.0, 3.0, math.inf)
+# Rows within this relative distance of γ_c may be undecided by the certificate (its band).
+VERDICT_BAND = 0.05
+# γ_c from data counts as accurate within this relative error of the oracle's.
+GAMMA_CRITICAL_TOLERANCE = 0.02
+# The regulator's columns, present in results.csv only for a sweep with the regulator on.
+REGULATOR_COLUMNS = ("regulator_gain_error", "regulator_pi_error", "regulator_gamma_error", "regulator_bias",
+                     "regulator_status")  # fmt: skip
+# data_stable: the certificate's Verdict codes (stable, unstable, undecided) as written.
+VERDICT_TEXT = ("true", "false", "undecided")
 
 
-def rows(results: dict[str, np.ndarray], gammas) -> dict[str, np.ndarray]:
-    """Column arrays of results.csv, one entry per (draw, follower, γ), in that order."""
+def rows(results: dict[str, np.ndarray], gammas, regulator: bool = False) -> dict[str, np.ndarray]:
+    """Column arrays of results.csv, one entry per (draw, follower, γ), in that order.
+
+    The regulator's columns (:data:`REGULATOR_COLUMNS`) only when ``regulator`` (the sweep's option).
+    """
     D, F = results["config"].shape
     G = len(gammas)
 
@@ -56,7 +68,18 @@ def rows(results: dict[str, np.ndarray], gammas) -> dict[str, np.ndarray]:
         # the matrix-vector products (one device or two), and they are not meant to 4 digits anyway.
         "cond": _significant(results["cond"].reshape(-1), 4),
         "error_estimate": _significant(results["error_estimate"].reshape(-1), 4),
+        # The certificate from data of the learned K_f, and γ_c from data (per follower).
+        "data_abscissa": results["data_abscissa"].reshape(-1),
+        "data_abscissa_low": results["data_abscissa_low"].reshape(-1),
+        "data_abscissa_high": results["data_abscissa_high"].reshape(-1),
+        "data_stable": np.asarray(VERDICT_TEXT)[results["data_verdict"].reshape(-1)],
+        "gamma_critical_from_data": per_follower(results["gamma_critical_from_data"]),
+        "gamma_critical_from_data_low": per_follower(results["gamma_critical_from_data_low"]),
+        "gamma_critical_from_data_high": per_follower(results["gamma_critical_from_data_high"]),
     }
+    if regulator:
+        cols |= {name: per_follower(results[name]) for name in REGULATOR_COLUMNS[:-1]}
+        cols["regulator_status"] = np.asarray(list(STATUS_NAMES.values()))[per_follower(results["regulator_status"])]
     return cols
 
 
@@ -162,6 +185,78 @@ def summarise(manifest: dict, cols: dict[str, np.ndarray], results: dict[str, np
             "learned_unstable_infinite_critical": int((learned_unstable & ~finite).sum()),
         },
         "gain_rel_error": _quantiles(cols["gain_rel_error"]),
+        "certificate": _certificate_summary(cols),
+        "gamma_critical_from_data": _gamma_critical_summary(results, gammas),
+    } | ({"regulator": _regulator_summary(results)} if "regulator_status" in cols else {})
+
+
+def _certificate_summary(cols: dict[str, np.ndarray]) -> dict:
+    """The data's verdict on each learned K_f against its true stability (the learned gain's own abscissa)."""
+    verdict, truth = cols["data_stable"], cols["learned_stable"]
+    decided = verdict != "undecided"
+    wrong = decided & ((verdict == "true") != truth)
+    with np.errstate(invalid="ignore"):
+        outside = ~(np.abs(cols["gamma_ratio"] - 1.0) <= VERDICT_BAND) | ~np.isfinite(cols["gamma_critical"])
+    true_abscissa, estimate = cols["learned_abscissa"], cols["data_abscissa"]
+    low, high = cols["data_abscissa_low"], cols["data_abscissa_high"]
+    error = np.abs(estimate - true_abscissa)
+    n_out = int(outside.sum())
+    return {
+        "rows": int(verdict.size),
+        "verdict_counts": {name: int((verdict == name).sum()) for name in VERDICT_TEXT},
+        "wrong_verdicts": int(wrong.sum()),
+        "band": VERDICT_BAND,
+        "rows_outside_band": n_out,
+        "decided_outside_band": float(decided[outside].mean()) if n_out else None,
+        "agreement_outside_band": float((decided & ~wrong)[outside].mean()) if n_out else None,
+        "undecided_inside_band": int((~decided & ~outside).sum()),
+        "abscissa_error": _quantiles(error),
+        "abscissa_within_1e-3_or_bracket_wider": int(((error <= 1e-3) | (high - low > 2e-3)).sum()),
+        "bracket_contains_true_abscissa": int(((low < true_abscissa) & (true_abscissa < high)).sum()),
+        "bracket_width": _quantiles(high - low),
+    }
+
+
+def _gamma_critical_summary(results: dict[str, np.ndarray], gammas) -> dict:
+    """γ_c from data against the exact one, per follower: inside the grid, below it, beyond it."""
+    exact = results["gamma_critical"].reshape(-1)
+    estimate = results["gamma_critical_from_data"].reshape(-1)
+    low = results["gamma_critical_from_data_low"].reshape(-1)
+    high = results["gamma_critical_from_data_high"].reshape(-1)
+    first, last = min(gammas), max(gammas)
+    inside = (exact >= first) & (exact < last)
+    beyond = ~(exact < last)  # γ_c = inf or past the grid's last γ: no grid gain need be unstable
+    below = exact < first
+    with np.errstate(invalid="ignore", divide="ignore"):
+        error = np.abs(estimate / exact - 1.0)
+    n_inside, n_beyond = int(inside.sum()), int(beyond.sum())
+    return {
+        "followers": int(exact.size),
+        "tolerance": GAMMA_CRITICAL_TOLERANCE,
+        "followers_inside_grid": n_inside,
+        "within_tolerance_inside_grid": float((error[inside] <= GAMMA_CRITICAL_TOLERANCE).mean()) if n_inside else None,
+        "relative_error_inside_grid": _quantiles(error[inside]),
+        "bracket_contains_exact_inside_grid": int(((low <= exact) & (exact <= high))[inside].sum()),
+        "beyond_grid_inside_grid": int(np.isinf(estimate[inside]).sum()),  # max Re λ rose and fell between grid points
+        "followers_beyond_grid": n_beyond,
+        "beyond_grid_agreement": float(np.isinf(estimate[beyond]).mean()) if n_beyond else None,
+        "followers_below_grid": int(below.sum()),
+        "below_grid_agreement": float((high[below] == first).mean()) if below.any() else None,
+    }
+
+
+def _regulator_summary(results: dict[str, np.ndarray]) -> dict:
+    """The learned output regulators against the oracle, one entry per follower."""
+    status = np.asarray(list(STATUS_NAMES.values()))[results["regulator_status"].reshape(-1)]
+    bias = results["regulator_bias"].reshape(-1)
+    return {
+        "followers": int(status.size),
+        "status_counts": {name: int((status == name).sum()) for name in STATUS_NAMES.values()},
+        "gain_error": _quantiles(results["regulator_gain_error"].reshape(-1)),
+        "pi_error": _quantiles(results["regulator_pi_error"].reshape(-1)),
+        "gamma_error": _quantiles(results["regulator_gamma_error"].reshape(-1)),
+        "bias": _quantiles(bias),
+        "followers_unstable": int(np.isnan(bias).sum()),
     }
 
 
@@ -175,7 +270,7 @@ def finish(dirs, out, *, extra_files=None) -> dict:
     dirs = _directories(dirs)
     manifest, results = load(dirs)
     config = manifest["config"]
-    cols = rows(results, config["gammas"])
+    cols = rows(results, config["gammas"], config.get("regulator", False))
     summary = summarise(manifest, cols, results)
     compute = float(results["seconds"].sum())
     sessions = [s for d in dirs for s in _sessions(d)]
