@@ -7,7 +7,7 @@ of A + B K_f for both, the exact critical discount γ_c, the printed bound γ* (
 the steady-state bias, the gain error, the iterations and the learner's status; from the
 data alone, the certificate of each learned K_f (its abscissa, bracket and verdict) and
 γ_c from data. --regulator adds each follower's learned output regulator (its own
-flight; about 0.16 s per follower more) against the oracle.
+flight; 0.13 to 0.3 s per follower more) against the oracle.
 
 Writes OUT/results.csv (one row per draw, follower and γ), OUT/summary.json and the
 plots; OUT/chunks/ holds one file per finished chunk, so --resume after a kill, even
@@ -146,7 +146,7 @@ OPTIONS = [
         "regulator",
         bool,
         DEFAULTS.regulator,
-        "also learn each follower's output regulator from a flight of its own, against the oracle (about 0.16 s a follower)",
+        "also learn each follower's output regulator from a flight of its own, against the oracle (0.13-0.3 s a follower)",
         _boolean,
     ),
     Option("noise_scale", float, DEFAULTS.noise_scale, "RMS of the exploration on every input", positive_float),
