@@ -200,7 +200,7 @@ def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: in
         def step(X, g):
             return X @ Phi_t + g, X
 
-        X_end, Xk = jax.lax.scan(step, X, forcing_i, unroll=True)  # straight-line steps: 20 % less CPU for the channels
+        X_end, Xk = jax.lax.scan(step, X, forcing_i)
         Xk = jnp.swapaxes(Xk, 0, 1)  # [E, steps, n]
         stages = (Xk @ Sx_t + w_i @ Sw_t).reshape(E, 4 * steps, n)  # step-major, then stage
         inputs = (Xk @ Ux_t + w_i @ Uw_t).reshape(E, 4 * steps, m)

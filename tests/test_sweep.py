@@ -400,7 +400,23 @@ def test_two_devices_match_one(reference, tmp_path, cache):
     done = run_cli(*SMALL, "--chunk", 2, "--out", out, "--compile-cache", cache, env=env)
     assert done.returncode == 0, done.stderr
     assert json.loads((out / sweep.SUMMARY).read_text())["timings"]["sessions"][0]["devices"] == 2
-    assert (out / sweep.RESULTS).read_bytes() == (reference / sweep.RESULTS).read_bytes()
+    # Another device count compiles another program: every decision and count equal, the numbers
+    # to roundoff as the regressor amplifies it (the gain's error differs by less than its estimate).
+    two, one = read_rows(out), read_rows(reference)
+    assert [row.keys() for row in two] == [row.keys() for row in one]
+    for a, b in zip(two, one):
+        for key in a:
+            try:
+                x, y = float(a[key]), float(b[key])
+            except ValueError:
+                assert a[key] == b[key], key
+                continue
+            if key == "gain_rel_error":
+                assert abs(x - y) <= float(a["error_estimate"]), (x, y)
+            elif key in ("iterations", "rank", "draw", "follower"):
+                assert x == y, key
+            else:
+                assert x == y or (np.isnan(x) and np.isnan(y)) or abs(x - y) <= 1e-6 * max(abs(x), abs(y)), (key, x, y)
 
 
 @pytest.mark.parametrize(

@@ -8,7 +8,8 @@ Reproducibility. Draw ``d`` depends only on the seed and ``d``: with
 With the regulator on, its data are those of
 ``output_regulation.collect_regulator(<those followers>, Q, key=regulator_key(data_key, d))``.
 Every draw goes through the same compiled step, one draw per device per call, so its
-results are bit-identical whichever chunk size, resume, slice or device count computes it.
+results are bit-identical whichever chunk size, resume, slice or process computes it (another
+device count compiles another program: equal to roundoff, docs/sweep.md).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from .. import oracle
 from .._vech import vech_size
 from ..blocks import learn_blocks
 from ..certificate import Certificate, GammaCritical, Verdict, _certify, _gamma_critical, _refine
+from ..channels import critical_discounts
 from ..data import DataSettings
 from ..formation import N_REF, leader_matrices
 from ..learner import DEFAULT_ACCURACY, default_rank_rtol, learn
@@ -133,7 +135,9 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
     return DrawResults(
         config=cfg[0].astype(jnp.int32),
         params=params.stack(),
-        gamma_critical=oracle.critical_discount(A, B, C, Q, R, gamma_max),
+        # γ_c of the lateral channels, which decide it (rfjax.channels): the 12-state oracle's value
+        # (equal to 5e-15 on 50 followers) at a quarter of its cost; the sweep's weights are diagonal.
+        gamma_critical=jnp.min(critical_discounts(params.stack(), jnp.diagonal(Q), jnp.diagonal(R), gamma_max), -1),
         gamma_bound=oracle.discount_bound(B, C, Q, R),
         learned_abscissa=learned_abscissa,
         oracle_abscissa=oracle_abscissa,
