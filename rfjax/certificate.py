@@ -52,6 +52,13 @@ LADDER = 10.0 ** -np.arange(9.0)
 # A test decides when |λ_min(P)| exceeds this many standard deviations of its error (the
 # rows' error level already at its upper 99.9 % confidence bound) plus roundoff.
 CONFIDENCE_FACTOR = 4.0
+# γ_c from data: an interior maximum of the certified abscissa over the grid within this
+# distance of 0 [s⁻¹] is searched between its neighbours for an excursion above 0. On the
+# default study every follower whose max Re λ rose above 0 and fell back between grid
+# points showed one within 0.051 of 0 (372 of 4,329 with γ_c inside the grid).
+EXCURSION_REACH = 0.1
+# Regula falsi stops once the bracket of γ_c is this narrow (relative).
+BRACKET_RTOL = 1e-3
 
 
 class Verdict(enum.IntEnum):
@@ -381,74 +388,163 @@ def _gamma_critical(gammas, verdict, abscissa) -> GammaCritical:
 
 
 def refine_gamma_critical(
-    data: BellmanData, R, gammas, K, certificate: Certificate, *, states: int, steps: int = 3
+    data: BellmanData, R, gammas, K, certificate: Certificate, *, states: int, steps: int = 3, search_steps: int = 4
 ) -> GammaCritical:
-    """:func:`gamma_critical_from_data`, then the bracket narrowed by learning and certifying inside it.
+    """:func:`gamma_critical_from_data`, then narrowed by learning and certifying between the grid's points.
 
     ``data`` (batch ``[...]``) and ``K [..., G, m, n]`` (the full gains learned from them at
     each γ of ``gammas``, e.g. a tracking gain's 20 columns) and ``certificate [..., G]`` (of
-    their first ``states`` columns, the plant's own). Where the grid brackets γ_c between a
-    certified-stable and a certified-unstable gain, each of ``steps`` steps learns the gain
-    at a γ inside the bracket (regula falsi on the certified abscissa, in log γ) from the
-    same data rediscounted to it (no new flight), warm-started from the stable end, and
-    certifies it; a certified verdict moves one end. Elsewhere the grid's answer stands.
-    Learning options are the learner's defaults.
+    their first ``states`` columns, the plant's own). Every probe learns the gain at a γ
+    between grid points from the same data rediscounted to it (no new flight), warm-started
+    from a certified-stable neighbour, and certifies it. Two searches use them:
+
+    - where no grid gain is certified unstable but the certified abscissa has an interior
+      maximum within ``EXCURSION_REACH`` of 0 (max Re λ may rise above 0 and fall back
+      between two grid points), up to ``search_steps`` probes look for its top
+      (successive parabolic interpolation in log γ, safeguarded by golden sections); a
+      probe certified unstable brackets γ_c, one undecided (within the band of 0) locates it;
+    - where γ_c is bracketed between a certified-stable and a certified-unstable gain,
+      ``steps`` steps of regula falsi (Illinois) on the certified abscissa in log γ narrow it.
+
+    Elsewhere the grid's answer stands. Learning options are the learner's defaults.
     """
     found = gamma_critical_from_data(gammas, certificate)
     batch = tuple(np.shape(data.max_abs_state))
     if tuple(np.shape(K))[: len(batch) + 1] != batch + (len(gammas),):
         raise ValueError(f"K: must be [..., {len(gammas)}, m, n] with the data's batch {batch} in front, got {np.shape(K)}")
     return _refine(data, jnp.asarray(R, jnp.float64), jnp.asarray(gammas, jnp.float64), jnp.asarray(K), certificate.abscissa,
-                   found, steps=int(steps), states=int(states))  # fmt: skip
+                   found, steps=int(steps), search_steps=int(search_steps), states=int(states))  # fmt: skip
 
 
-@partial(jax.jit, static_argnames=("steps", "states"))
-def _refine(data, R, gammas, K, abscissa, found: GammaCritical, *, steps, states) -> GammaCritical:
+class _Probe(NamedTuple):
+    verdict: jax.Array  # [] a Verdict code, or -1 when the learner or the certificate failed
+    abscissa: jax.Array  # []
+    K: jax.Array  # [m, n] the gain learned there
+
+
+class _Bracket(NamedTuple):
+    """γ_c in (lo, hi), the certified abscissas at both ends and the stable end's gain, for regula falsi."""
+
+    lo: jax.Array
+    hi: jax.Array  # inf: no end certified unstable
+    a_lo: jax.Array
+    a_hi: jax.Array
+    K_lo: jax.Array
+    weight_lo: jax.Array  # [] Illinois: an end kept while the other moves twice counts half, so neither stalls
+    weight_hi: jax.Array
+    side: jax.Array  # [] int: the end the last step moved (+1 lo, -1 hi, 0 none)
+    estimate: jax.Array  # [] γ of a probe found undecided (γ_c within its band), NaN if none
+
+
+def _parabola_vertex(x, f):
+    """Where the parabola through (x_i, f_i), i = 0, 1, 2, peaks (x[1] if it does not)."""
+    d0, d2 = x[1] - x[0], x[1] - x[2]
+    num = d0**2 * (f[1] - f[2]) - d2**2 * (f[1] - f[0])
+    den = d0 * (f[1] - f[2]) - d2 * (f[1] - f[0])
+    return jnp.where(den > 0, x[1] - 0.5 * num / jnp.where(den > 0, den, 1.0), x[1])
+
+
+@partial(jax.jit, static_argnames=("steps", "search_steps", "states"))
+def _refine(data, R, gammas, K, abscissa, found: GammaCritical, *, steps, search_steps, states) -> GammaCritical:
     batch = data.max_abs_state.shape
     size, G = math.prod(batch), gammas.shape[0]
-    m, n = K.shape[-2:]
     flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), (data, K, abscissa, found))
     weight = jnp.eye(states)
-    rtol = default_rank_rtol(data.delta_xx.shape[-2], vech_size(states) + m * states)
+    rtol = default_rank_rtol(data.delta_xx.shape[-2], vech_size(states) + K.shape[-2] * states)
+    log_grid = jnp.log(gammas)
 
     def one(args):
         data, K, abscissa, found = args
         g0 = jnp.argmin(data.gamma)
         delta0, ixx0, ixu0, cost0, gamma0 = (
-            data.delta_xx[g0],
-            data.int_xx[g0],
-            data.int_xu[g0],
-            data.int_cost[g0],
-            data.gamma[g0],
+            x[g0] for x in (data.delta_xx, data.int_xx, data.int_xu, data.int_cost, data.gamma)
         )
+
+        def probe(log_gamma, K_start) -> _Probe:
+            gamma = jnp.exp(log_gamma)
+            shifted = BellmanData((delta0 + (gamma0 - gamma) * ixx0)[None], ixx0[None], ixu0[None], cost0[None],
+                                  gamma[None], data.max_abs_state)  # fmt: skip
+            result = jax.tree.map(lambda x: x[0], learn(shifted, R, K_start))
+            cert = jax.tree.map(lambda x: x[0], _certify_problem(delta0, ixx0, ixu0, gamma0, data.max_abs_state,
+                                                                  result.K[None, :, :states], weight, rtol))  # fmt: skip
+            good = (result.status == Status.CONVERGED) & (cert.status == CertificateStatus.CERTIFIED)
+            return _Probe(jnp.where(good, cert.verdict, -1), cert.abscissa, result.K)
+
+        # The excursion search: a triple (x0 < x1 < x2) of certified-stable points in log γ, the middle highest.
+        interior = jnp.arange(1, G - 1)
+        peaked = ((abscissa[1:-1] >= abscissa[:-2]) & (abscissa[1:-1] >= abscissa[2:]) & (gammas[2:] <= found.low)
+                  & (abscissa[1:-1] > -EXCURSION_REACH))  # fmt: skip
+        k = interior[jnp.argmax(jnp.where(peaked, abscissa[1:-1], -jnp.inf))] if G > 2 else 0
+        searching = (G > 2) & jnp.any(peaked) & ~jnp.isfinite(found.high)
+        pick = jnp.clip(k + jnp.arange(-1, 2), 0, G - 1)
+        nan, unit, zero = jnp.asarray(jnp.nan), jnp.asarray(1.0), jnp.asarray(0)
+
+        # Both searches are while loops whose condition skips the work where there is none.
+        def search_step(state):
+            i, x, f, Ks, _, kept = state
+            width = x[2] - x[0]
+            golden = jnp.where(x[2] - x[1] > x[1] - x[0], x[1] + 0.382 * (x[2] - x[1]), x[1] - 0.382 * (x[1] - x[0]))
+            v = _parabola_vertex(x, f)
+            ok = (v > x[0] + 0.05 * width) & (v < x[2] - 0.05 * width) & (jnp.abs(v - x[1]) > 0.02 * width)
+            v = jnp.where(ok, v, golden)
+            p = probe(v, Ks[1])
+            right = v > x[1]
+            below = jnp.where(right, 1, 0)  # the triple's highest point below v: the stable end of a bracket
+            stable, unstable, undecided = (p.verdict == code for code in Verdict)
+            crossing = _Bracket(jnp.exp(x[below]), jnp.where(unstable, jnp.exp(v), jnp.inf), f[below], p.abscissa,
+                                Ks[below], unit, unit, zero, jnp.where(undecided, jnp.exp(v), nan))  # fmt: skip
+            # Keep three points around the highest: v replaces the end on its far side, or becomes an end.
+            higher = p.abscissa >= f[1]
+            order = jnp.where(right, jnp.where(higher, jnp.array([1, 3, 2]), jnp.array([0, 1, 3])),
+                              jnp.where(higher, jnp.array([0, 3, 1]), jnp.array([3, 1, 2])))  # fmt: skip
+            xs, fs, Kall = jnp.append(x, v), jnp.append(f, p.abscissa), jnp.concatenate([Ks, p.K[None]])
+            kept = jax.tree.map(lambda a, b: jnp.where(unstable | undecided, a, b), crossing, kept)
+            return (i + 1, jnp.where(stable, xs[order], x), jnp.where(stable, fs[order], f),
+                    jnp.where(stable, Kall[order], Ks), ~stable, kept)  # fmt: skip
+
+        none = _Bracket(found.low, found.high, nan, nan, K[0], unit, unit, zero, nan)
+        start = (0, log_grid[pick], abscissa[pick], K[pick], ~searching, none)
+        if G > 2:
+            *_, from_search = jax.lax.while_loop(lambda s: (s[0] < search_steps) & ~s[4], search_step, start)
+        else:
+            from_search = none
+        excursion = searching & jnp.isfinite(from_search.a_hi)  # a probe crossed 0 or came within its band
+
+        # The grid's own bracket: a certified-stable point next to the first certified-unstable one.
         hi_index = jnp.clip(jnp.searchsorted(gammas, found.high), 0, G - 1)
         lo_index = jnp.clip(hi_index - 1, 0, G - 1)
-        bracketed = jnp.isfinite(found.high) & (found.low > 0) & (gammas[lo_index] == found.low)
+        on_grid = jnp.isfinite(found.high) & (found.low > 0) & (gammas[lo_index] == found.low)
+        grid = _Bracket(found.low, found.high, abscissa[lo_index], abscissa[hi_index], K[lo_index], unit, unit, zero, nan)
+        bracket = jax.tree.map(lambda a, b: jnp.where(excursion, a, b), from_search, grid)
 
-        def refine():
-            def step(_, state):
-                lo, hi, a_lo, a_hi, K_lo, estimate = state
-                t = jnp.clip(-a_lo / (a_hi - a_lo), 0.1, 0.9)  # kept off the ends: regula falsi stalls on one side
-                gamma = jnp.exp(jnp.log(lo) + t * (jnp.log(hi) - jnp.log(lo)))
-                shifted = BellmanData((delta0 + (gamma0 - gamma) * ixx0)[None], ixx0[None], ixu0[None], cost0[None],
-                                      gamma[None], data.max_abs_state)  # fmt: skip
-                result = jax.tree.map(lambda x: x[0], learn(shifted, R, K_lo))
-                cert = jax.tree.map(lambda x: x[0], _certify_problem(delta0, ixx0, ixu0, gamma0, data.max_abs_state,
-                                                                      result.K[None, :, :states], weight, rtol))  # fmt: skip
-                good = (result.status == Status.CONVERGED) & (cert.status == CertificateStatus.CERTIFIED)
-                stable, unstable = good & (cert.verdict == Verdict.STABLE), good & (cert.verdict == Verdict.UNSTABLE)
-                undecided = good & (cert.verdict == Verdict.UNDECIDED)  # within the band of 0: γ_c is here
-                estimate = jnp.where(undecided, gamma, estimate)
-                return (jnp.where(stable, gamma, lo), jnp.where(unstable, gamma, hi), jnp.where(stable, cert.abscissa, a_lo),
-                        jnp.where(unstable, cert.abscissa, a_hi), jnp.where(stable, result.K, K_lo), estimate)  # fmt: skip
+        def falsi_step(b: _Bracket) -> _Bracket:
+            a_lo, a_hi = b.weight_lo * b.a_lo, b.weight_hi * b.a_hi
+            t = jnp.clip(-a_lo / (a_hi - a_lo), 0.05, 0.95)
+            v = jnp.log(b.lo) + t * (jnp.log(b.hi) - jnp.log(b.lo))
+            p = probe(v, b.K_lo)
+            stable, unstable = p.verdict == Verdict.STABLE, p.verdict == Verdict.UNSTABLE
+            gamma = jnp.exp(v)
+            return _Bracket(
+                jnp.where(stable, gamma, b.lo), jnp.where(unstable, gamma, b.hi),
+                jnp.where(stable, p.abscissa, b.a_lo), jnp.where(unstable, p.abscissa, b.a_hi),
+                jnp.where(stable, p.K, b.K_lo),
+                jnp.where(stable, 1.0, jnp.where(unstable & (b.side == -1), 0.5 * b.weight_lo, b.weight_lo)),
+                jnp.where(unstable, 1.0, jnp.where(stable & (b.side == 1), 0.5 * b.weight_hi, b.weight_hi)),
+                jnp.where(stable, 1, jnp.where(unstable, -1, 0)),
+                jnp.where(p.verdict == Verdict.UNDECIDED, gamma, b.estimate),
+            )  # fmt: skip
 
-            start = (found.low, found.high, abscissa[lo_index], abscissa[hi_index], K[lo_index], jnp.asarray(jnp.nan))
-            lo, hi, a_lo, a_hi, _, estimate = jax.lax.fori_loop(0, steps, step, start)
-            t = jnp.clip(-a_lo / (a_hi - a_lo), 0.0, 1.0)
-            interpolated = jnp.exp(jnp.log(lo) + t * (jnp.log(hi) - jnp.log(lo)))
-            return GammaCritical(jnp.where(jnp.isnan(estimate), interpolated, estimate), lo, hi)
+        bracketed = on_grid | excursion
 
-        return jax.lax.cond(bracketed, refine, lambda: found)
+        def more(state):  # a probe within the band of 0 ends it, and so does a narrow bracket
+            b = state[1]
+            return bracketed & (state[0] < steps) & jnp.isnan(b.estimate) & (b.hi > (1.0 + BRACKET_RTOL) * b.lo)
+
+        _, b = jax.lax.while_loop(more, lambda s: (s[0] + 1, falsi_step(s[1])), (0, bracket))
+        t = jnp.clip(-b.a_lo / (b.a_hi - b.a_lo), 0.0, 1.0)
+        interpolated = jnp.exp(jnp.log(b.lo) + t * (jnp.log(b.hi) - jnp.log(b.lo)))
+        narrowed = GammaCritical(jnp.where(jnp.isnan(b.estimate), interpolated, b.estimate), b.lo, b.hi)
+        return jax.tree.map(lambda a, b: jnp.where(bracketed, a, b), narrowed, found)
 
     out = jax.lax.map(one, flat)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

@@ -40,6 +40,11 @@ _KRONECKER_MAX_N = 5  # Lyapunov equations up to this size by the Kronecker form
 _RESIDUAL_RTOL = 1e-8
 _MARGIN_RTOL = 1e-10
 _PSD_RTOL = 1e-8
+# critical_discount: a local maximum of the scanned margin within this distance of 0 [s⁻¹] is
+# climbed. On its log grid (96 points to γ = 1000, 7.6 % apart) a top that rises above 0 between
+# two points lies at most about 1e-3 above them on the default study's followers.
+PEAK_REACH = 0.05
+GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 
 
 class CareStatus(enum.IntEnum):
@@ -395,15 +400,20 @@ def discount_bound(B, C, Q, R) -> jax.Array:
 
 
 @partial(jax.jit, static_argnames=("grid_points", "bisection_steps"))
-def critical_discount(A, B, C, Q, R, gamma_max=GAMMA_MAX, grid_points: int = 96, bisection_steps: int = 60) -> jax.Array:
+def critical_discount(
+    A, B, C, Q, R, gamma_max=GAMMA_MAX, grid_points: int = 96, bisection_steps: int = 60, peak_steps: int = 24
+) -> jax.Array:
     """Exact critical discount γ_c [...]: the smallest γ at which A + B K_f(γ) stops being Hurwitz.
 
     K_f(γ) is the discounted-LQR gain of the follower (eq. 19). The margin
-    α(γ) = max Re λ(A + B K_f(γ)) is scanned on γ = 0 and a log grid up to ``gamma_max``,
-    then the first sign change is refined by bisection. ``inf`` when the loop stays
-    Hurwitz up to ``gamma_max`` (typical of followers with fast attitude loops);
-    ``0`` when it is not Hurwitz even at γ = 0. A γ without a stabilising solution (NaN
-    gain) counts as not Hurwitz.
+    α(γ) = max Re λ(A + B K_f(γ)) is scanned on γ = 0 and a log grid up to ``gamma_max``.
+    α need not be monotone: it can rise above 0 and fall back between two grid points. So
+    the highest local maximum of the scan before its first non-Hurwitz point, when it is
+    within ``PEAK_REACH`` of 0, is climbed by ``peak_steps`` golden sections between its
+    neighbours; a top above 0 is the first loss of stability. That first sign change is
+    then refined by bisection. ``inf`` when the loop stays Hurwitz up to ``gamma_max``
+    (typical of followers with fast attitude loops); ``0`` when it is not Hurwitz even at
+    γ = 0. A γ without a stabilising solution (NaN gain) counts as not Hurwitz.
     """
     A, B, C, Q, R = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, C, Q, R))
     gamma_max = jnp.asarray(gamma_max, dtype=jnp.float64)
@@ -414,24 +424,40 @@ def critical_discount(A, B, C, Q, R, gamma_max=GAMMA_MAX, grid_points: int = 96,
         def margin(gamma):
             return closed_loop_abscissa(A, B, discounted_lqr(A, B, Q_bar, R, gamma)[1])
 
-        def not_hurwitz(gamma):
-            # NaN: no stabilising solution, a mode of A - γ/2 I with Re λ ≥ 0 that no gain moves (or
-            # need move: unobserved), so no gain of the family makes A + B K Hurwitz.
-            return ~(margin(gamma) < 0)
-
         grid = jnp.concatenate([jnp.zeros(1), jnp.geomspace(1e-3, 1.0, grid_points - 1) * gamma_max])
-        unstable = jax.vmap(not_hurwitz)(grid)
-        first = jnp.argmax(unstable)
-        lo, hi = grid[jnp.maximum(first - 1, 0)], grid[first]
+        margins = jax.vmap(margin)(grid)
+        # NaN: no stabilising solution, a mode of A - γ/2 I with Re λ ≥ 0 that no gain moves (or
+        # need move: unobserved), so no gain of the family makes A + B K Hurwitz.
+        unstable = ~(margins < 0)
+        first = jnp.where(unstable.any(), jnp.argmax(unstable), grid_points)
+
+        # The highest interior local maximum before `first`, climbed in log γ.
+        index = jnp.arange(1, grid_points - 1)
+        peaked = (margins[1:-1] >= margins[:-2]) & (margins[1:-1] >= margins[2:]) & (index + 1 < first)
+        peaked &= margins[1:-1] > -PEAK_REACH
+        k = index[jnp.argmax(jnp.where(peaked, margins[1:-1], -jnp.inf))]
+
+        def golden(_, ends):
+            a, b = ends
+            c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
+            left = margin(jnp.exp(c)) >= margin(jnp.exp(d))
+            return jnp.where(left, a, c), jnp.where(left, d, b)
+
+        a, b = jax.lax.fori_loop(0, jnp.where(peaked.any(), peak_steps, 0), golden,
+                                 (jnp.log(grid[k - 1]), jnp.log(grid[k + 1])))  # fmt: skip
+        top = jnp.exp(0.5 * (a + b))
+        bump = peaked.any() & ~(margin(top) < 0)
 
         def bisect(_, bracket):
             lo, hi = bracket
             mid = 0.5 * (lo + hi)
-            bad = not_hurwitz(mid)
+            bad = ~(margin(mid) < 0)
             return jnp.where(bad, lo, mid), jnp.where(bad, mid, hi)
 
+        lo = jnp.where(bump, grid[k - 1], grid[jnp.clip(first - 1, 0, grid_points - 1)])
+        hi = jnp.where(bump, top, grid[jnp.clip(first, 0, grid_points - 1)])
         lo, hi = jax.lax.fori_loop(0, bisection_steps, bisect, (lo, hi))
-        return jnp.where(~unstable.any(), jnp.inf, jnp.where(first == 0, 0.0, hi))
+        return jnp.where(~unstable.any() & ~bump, jnp.inf, jnp.where(first == 0, 0.0, hi))
 
     batched = jnp.vectorize(one, signature="(n,n),(n,m),(p,n),(p,p),(m,m),()->()")
     return batched(A, B, C, Q, R, gamma_max)

@@ -13,6 +13,7 @@ import gc  # noqa: E402
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -25,3 +26,13 @@ def _release_compiled_code():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """A persistent compilation cache shared by a module's sweeps in this process and the subprocesses they start."""
+    path = tmp_path_factory.mktemp("jax-cache")
+    previous = jax.config.jax_compilation_cache_dir
+    yield str(path)
+    jax.config.update("jax_compilation_cache_dir", previous)
+    compilation_cache.reset_cache()

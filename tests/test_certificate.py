@@ -19,6 +19,7 @@ from rfjax.certificate import (
 from rfjax.data import DataSettings
 from rfjax.learner import Status, learn
 from rfjax.rollout import collect_problems
+from rfjax.sweep import sweep_keys
 from rfjax.tracking import PAPER_Q, PAPER_R, learn_tracking
 
 SETTINGS = DataSettings(dt=0.01, steps_per_interval=10, intervals=20, episodes=6, noise_scale=1.0)
@@ -133,9 +134,13 @@ def test_bad_input_is_refused_or_flagged():
 
 @pytest.fixture(scope="module")
 def followers():
-    """Every configuration: the paper's five followers (nominal airframes, one loaded) and five random draws."""
+    """Every configuration: the paper's five followers (nominal airframes, one loaded), five random
+    draws, and two followers of the default study whose max Re λ rises above 0 and falls back
+    between two points of the grid (draw 897's follower 1 and draw 524's follower 4)."""
     drawn = rotorcraft.sample(jax.random.PRNGKey(11), 1, 5)
-    params = jax.tree.map(lambda a, b: jnp.concatenate([a, b[0]]), rotorcraft.paper_followers(), drawn)
+    studied, _ = rotorcraft.sample_draws(sweep_keys(0)[0], jnp.array([897, 524]), 5)
+    studied = jax.tree.map(lambda a: jnp.stack([a[0, 1], a[1, 4]]), studied)
+    params = jax.tree.map(lambda a, b, c: jnp.concatenate([a, b[0], c]), rotorcraft.paper_followers(), drawn, studied)
     grid = np.geomspace(1.0, 32.0, 8)
     # The 20-state data: the certificate reads the follower's own 12 states off them.
     learned, data = learn_tracking(params, grid, key=jax.random.PRNGKey(12), structure="full")
@@ -170,11 +175,17 @@ def test_gamma_critical_from_data_against_the_oracle(followers):
     inside = np.isfinite(high) & (low > 0)
     assert inside.sum() >= 3
     assert np.all((low[inside] <= exact[inside]) & (np.abs(estimate[inside] / exact[inside] - 1) < 0.15))
+    stepped_over = np.isfinite(exact[-2:]) & np.isinf(high[-2:])  # the grid alone misses both excursions
+    assert np.all(stepped_over), (exact[-2:], high[-2:])
     with pytest.raises(ValueError, match="gammas"):
         gamma_critical_from_data(grid[::-1], cert)
     # Learning and certifying inside the bracket, from the same data rediscounted, narrows it onto γ_c.
-    refined = refine_gamma_critical(data, PAPER_R, grid, learned.K, cert, states=rotorcraft.N_STATE, steps=3)
+    # Where the grid sees no unstable gain, a search near a maximum of the certified abscissa finds the excursions.
+    refined = refine_gamma_critical(data, PAPER_R, grid, learned.K, cert, states=rotorcraft.N_STATE, steps=6)
     r_estimate, r_low, r_high = (np.asarray(x) for x in refined)
-    assert np.all((low <= r_low) & (r_high <= high) & (r_low <= exact) & (exact <= r_high))
-    assert np.all(np.abs(r_estimate[inside] / exact[inside] - 1) < 0.02)
-    assert np.all(np.isinf(r_estimate[np.isinf(exact)]))
+    assert np.all((r_high <= high) & (r_low <= exact) & (exact <= r_high))
+    assert np.all(r_low[inside] >= low[inside])
+    finite = np.isfinite(exact)
+    assert finite.sum() >= 5
+    assert np.all(np.abs(r_estimate[finite] / exact[finite] - 1) < 0.02), (r_estimate, exact)
+    assert np.all(np.isinf(r_estimate[~finite]))

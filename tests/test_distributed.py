@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache
+from sweep_cli import main
 
-import rfjax.cli as cli
 from rfjax import sweep
 from rfjax.sweep import distributed
 
@@ -31,22 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 LAUNCHERS = ("SLURM_JOB_ID", "OMPI_MCA_orte_hnp_uri", "KUBERNETES_SERVICE_HOST")
 JOB_TIMEOUT = 300
 NO_LAUNCHER = "--distributed: no cluster launcher detected (SLURM, Open MPI, Kubernetes)"
-
-
-def main(monkeypatch, *args) -> int:
-    monkeypatch.setattr(cli, "COMMANDS", {"sweep": cli.COMMANDS["sweep"]})
-    return cli.main(["sweep", *map(str, args)])
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    import jax
-
-    path = tmp_path_factory.mktemp("jax-cache")
-    previous = jax.config.jax_compilation_cache_dir
-    yield str(path)
-    jax.config.update("jax_compilation_cache_dir", previous)
-    compilation_cache.reset_cache()
 
 
 @pytest.fixture(scope="module")

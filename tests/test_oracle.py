@@ -245,6 +245,26 @@ def test_critical_discount_brackets_the_loss_of_stability():
         assert scipy_margin(A[i], B[i], C[i], 500.0) < 0
 
 
+def sweep_follower(draw: int, follower: int):
+    """Follower ``follower`` of draw ``draw`` of the default study (seed 0), as (A, B, C)."""
+    from rfjax.sweep import sweep_keys
+
+    params, _ = rotorcraft.sample_draws(sweep_keys(0)[0], jnp.array([draw]), 5)
+    return (np.asarray(x) for x in rotorcraft.matrices(jax.tree.map(lambda a: a[0, follower], params)))
+
+
+def test_critical_discount_finds_a_loss_of_stability_between_its_grid_points():
+    # This follower's margin rises above 0 near γ = 13.3 and falls back within 7 % of γ: on the
+    # 96-point grid it is negative everywhere, and a grid search alone reported γ_c = inf.
+    A, B, C = sweep_follower(524, 4)
+    grid = np.geomspace(1e-3, 1.0, 95) * 1000.0
+    assert max(scipy_margin(A, B, C, g) for g in grid) < 0
+    g = float(oracle.critical_discount(A, B, C, Q_PAPER, R_PAPER))
+    assert 13.0 < g < 13.6
+    assert scipy_margin(A, B, C, g * (1 - 1e-6)) < 0 <= scipy_margin(A, B, C, g * (1 + 1e-6))
+    assert all(scipy_margin(A, B, C, gamma) < 0 for gamma in np.linspace(0.01, g * 0.999, 200))
+
+
 def test_care_derivative_matches_finite_differences():
     rng = np.random.default_rng(11)
     A, B, Q, R, _ = random_problems(rng, 1, 4, 2)

@@ -28,9 +28,8 @@ import jax
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from jax.experimental.compilation_cache import compilation_cache
+from sweep_cli import main
 
-import rfjax.cli as cli
 from rfjax import rotorcraft, sweep
 from rfjax._defaults import GAMMA_MAX
 from rfjax.certificate import certify
@@ -45,21 +44,6 @@ SMALL = ["--draws", "3", "--followers", "2", "--gammas", "3,12", "--seed", "1", 
 # Only the sweep command: the sibling commands' modules are not needed here.
 RUNNER = "import sys, rfjax.cli as c; c.COMMANDS = {'sweep': c.COMMANDS['sweep']}; sys.exit(c.main(sys.argv[1:]))"
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """A persistent compilation cache shared by this process and the subprocesses it starts."""
-    path = tmp_path_factory.mktemp("jax-cache")
-    previous = jax.config.jax_compilation_cache_dir
-    yield str(path)
-    jax.config.update("jax_compilation_cache_dir", previous)
-    compilation_cache.reset_cache()
-
-
-def main(monkeypatch, *args) -> int:
-    monkeypatch.setattr(cli, "COMMANDS", {"sweep": cli.COMMANDS["sweep"]})
-    return cli.main(["sweep", *map(str, args)])
 
 
 def spawn(*args, env=None, **kwargs) -> subprocess.Popen:

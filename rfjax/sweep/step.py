@@ -42,8 +42,10 @@ from .config import Shape, SweepConfig
 # positions and yaw do not enter (their columns of E vanish when a4 = 0), the leader
 # velocity (10, 10, 4) m/s and yaw rate 0 do. bias = ‖E ς‖₂ in metres.
 BIAS_LEADER_STATE = np.array([0.0, 0.0, 0.0, 0.0, 10.0, 10.0, 4.0, 0.0])
-# Steps of regula falsi that narrow the data's bracket of γ_c (certificate.refine_gamma_critical).
-REFINE_STEPS = 3
+# γ_c from data (certificate.refine_gamma_critical): probes that look for an excursion of
+# max Re λ above 0 between grid points, then steps of regula falsi that narrow the bracket.
+SEARCH_STEPS = 4
+REFINE_STEPS = 6
 
 
 class DrawResults(NamedTuple):
@@ -185,7 +187,7 @@ def _certificate_fields(data, learned, gammas, blocks, R) -> dict:
         sorted_cert = jax.tree.map(lambda x: jnp.take(x, order, axis=-1), cert._replace(stats=None))
         grid = _gamma_critical(ascending, sorted_cert.verdict, sorted_cert.abscissa)
         refined = _refine(group_data, R_g, ascending, jnp.take(K, order, axis=-3), sorted_cert.abscissa, grid,
-                          steps=REFINE_STEPS, states=s)  # fmt: skip
+                          steps=REFINE_STEPS, search_steps=SEARCH_STEPS, states=s)  # fmt: skip
         if blocks is not None:  # [F, channels, ...]: the channels of this group as one more axis
             certificates.append(jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), cert._replace(stats=None)))
             found.append(jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), refined))
