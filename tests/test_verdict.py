@@ -39,8 +39,9 @@ def assert_rank_and_cond_agree(result, ranks, conds):
 
 @pytest.fixture(scope="module")
 def family_rows():
-    # n from 2 to 12, every window from far too short to ample, noise 0 and 1e-8 .. 1e-2.
-    return verdict_study.run_family(seed=11, count=5, states=(2, 7, 12))
+    # n = 3 and 9, every window from far too short to ample, noise 0 and 1e-8 .. 1e-2. Each
+    # (n, window) compiles anew: two sizes, not three, keep the suite's time down.
+    return verdict_study.run_family(seed=11, count=7, states=(3, 9))
 
 
 def test_converged_means_the_gain_is_right_over_a_random_family(family_rows):
