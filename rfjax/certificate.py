@@ -243,7 +243,9 @@ def _certify_problem(delta, ixx, ixu, gamma, peak, K, weight, rtol) -> Certifica
 
     # The estimate is a lower bound of the condition: a margin of 10 sends every doubtful case to the SVD.
     rank, cond = jax.lax.cond(estimate < 0.1 / rtol, lambda: (jnp.asarray(p), estimate), by_svd)
-    return jax.lax.map(lambda K: _certify_gain(ident, gamma, K, weight, dof, rtol, rank, cond), K)
+    # The gains of one problem as one batch: their tests are small, and batched they took 20 %
+    # less time than one after another (the sweep's channels, 8 gains each).
+    return jax.vmap(lambda K: _certify_gain(ident, gamma, K, weight, dof, rtol, rank, cond))(K)
 
 
 def _check_gain(data: BellmanData, K) -> tuple[tuple[int, ...], tuple[int, ...]]:

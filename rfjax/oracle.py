@@ -36,9 +36,12 @@ _SIGN_MAX_ITERS = 100
 _SIGN_TOL = 1e-10  # relative change of the sign iterate that ends the iteration (see _sign_iteration)
 _KRONECKER_MAX_N = 5  # Lyapunov equations up to this size by the Kronecker form (see _lyapunov)
 # Acceptance of a solution (relative, see _care): residual after refinement, closed-loop
-# margin, and the most negative eigenvalue of P tolerated as roundoff.
+# margin, and the most negative eigenvalue of P tolerated as roundoff. The margin is above
+# √ε ≈ 1.5e-8: a mode of H on the imaginary axis that is a Jordan pair (an oscillator Q does
+# not see) splits by O(√ε ‖H‖) under roundoff, and its closed-loop image came out at -1.5e-9
+# ‖A - S P‖ in one build of XLA and was rejected in another (test_oracle's oscillators).
 _RESIDUAL_RTOL = 1e-8
-_MARGIN_RTOL = 1e-10
+_MARGIN_RTOL = 1e-7
 _PSD_RTOL = 1e-8
 # critical_discount: a local maximum of the scanned margin within this distance of 0 [s⁻¹] is
 # climbed. On its log grid (96 points to γ = 1000, 7.6 % apart) a top that rises above 0 between
@@ -185,7 +188,7 @@ def care(A: jax.Array, B: jax.Array, Q: jax.Array, R: jax.Array) -> jax.Array:
 
     All NaN unless it is found (:class:`CareStatus` says why; ``discounted_lqr_checked``
     returns it): the data must be finite, A - S P (S = B R⁻¹ Bᵀ) Hurwitz with a margin of
-    1e-10 ‖A - S P‖_F, P PSD, and the refined residual within 1e-8 of the size of its terms.
+    1e-7 ‖A - S P‖_F, P PSD, and the refined residual within 1e-8 of the size of its terms.
     Differentiable (forward and reverse) by the implicit function theorem: the tangent
     solves a Lyapunov equation of the closed loop.
     """

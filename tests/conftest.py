@@ -3,10 +3,20 @@
 The host's thread settings of the command line (``rfjax._host``: one BLAS thread, a
 larger XLA pool), made before any test starts JAX or loads LAPACK: with XLA's default
 pool two batched LAPACK kernels can deadlock, and threaded BLAS is 10-20x slower here.
+
+XLA compiles the tests' programs without LLVM's optimisations: the suite's time is mostly
+compilation of small-batch programs (22 of 27 s in a group of the verdict family), which
+this halves; the results change at roundoff only (a small sweep: every column within 2e-10
+relative of the optimised build, the gain errors of order 1e-9 themselves). Subprocesses
+that tests start inherit the flag. Set XLA_FLAGS with another level to test that one.
 """
+
+import os
 
 from rfjax._host import configure_threads
 
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 configure_threads()
 
 import gc  # noqa: E402
@@ -30,8 +40,14 @@ def _release_compiled_code():
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    """A persistent compilation cache shared by a module's sweeps in this process and the subprocesses they start."""
-    path = tmp_path_factory.mktemp("jax-cache")
+    """A persistent compilation cache for a module's sweeps in this process and the subprocesses they start.
+
+    One directory for the whole run, every xdist worker included (their temporary folders
+    share a parent): test_sweep and test_distributed compile the same small sweep's step.
+    """
+    root = tmp_path_factory.getbasetemp()
+    path = (root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root) / "jax-cache"
+    path.mkdir(exist_ok=True)
     previous = jax.config.jax_compilation_cache_dir
     yield str(path)
     jax.config.update("jax_compilation_cache_dir", previous)

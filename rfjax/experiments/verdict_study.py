@@ -102,11 +102,12 @@ def evaluate(f: Family, key, method: str = "qr") -> list[dict]:
     )  # fmt: skip
     K_true = np.asarray(rfjax.discounted_lqr(f.A, f.B, Q, f.R, f.gamma)[1])
     error = np.asarray(rfjax.oracle.gain_error(result.K, K_true))
+    # Every problem's regressor from one compiled call (one at a time, each of its operations compiled anew).
+    problems = jax.tree.map(lambda x: x[:, 0] if x.ndim > 1 else x, data._replace(gamma=data.gamma[:, 0]))
+    regressors = np.asarray(jax.jit(jax.vmap(learner.regressor))(problems, result.K, f.R)[0])
     rows = []
     for i in range(count):
-        one = jax.tree.map(lambda x, i=i: x[i, 0] if x.ndim > 1 else x[i], data._replace(gamma=data.gamma[:, 0]))
-        M, _ = learner.regressor(one, result.K[i], f.R[i])
-        rank, cond = numpy_rank_cond(np.asarray(M))
+        rank, cond = numpy_rank_cond(regressors[i])
         rows.append(
             {
                 "n": n,
