@@ -6,9 +6,10 @@ pool two batched LAPACK kernels can deadlock, and threaded BLAS is 10-20x slower
 
 XLA compiles the tests' programs without LLVM's optimisations: the suite's time is mostly
 compilation of small-batch programs (22 of 27 s in a group of the verdict family), which
-this halves; the results change at roundoff only (a small sweep: every column within 2e-10
-relative of the optimised build, the gain errors of order 1e-9 themselves). Subprocesses
-that tests start inherit the flag. Set XLA_FLAGS with another level to test that one.
+this halves (level 0: 11.7 s; with the expensive passes off too: 10.2 s); the results
+change at roundoff only (a small sweep: every column within 2e-10 relative of the optimised
+build, the gain errors of order 1e-9 themselves). Subprocesses that tests start inherit the
+flags. Set XLA_FLAGS with another level to test that one.
 """
 
 import os
@@ -16,7 +17,8 @@ import os
 from rfjax._host import configure_threads
 
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+    fast_compile = " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + fast_compile).strip()
 configure_threads()
 
 import gc  # noqa: E402
