@@ -38,8 +38,9 @@ _KRONECKER_MAX_N = 5  # Lyapunov equations up to this size by the Kronecker form
 # Acceptance of a solution (relative, see _care): residual after refinement, closed-loop
 # margin, and the most negative eigenvalue of P tolerated as roundoff. The margin is above
 # √ε ≈ 1.5e-8: a mode of H on the imaginary axis that is a Jordan pair (an oscillator Q does
-# not see) splits by O(√ε ‖H‖) under roundoff, and its closed-loop image came out at -1.5e-9
-# ‖A - S P‖ in one build of XLA and was rejected in another (test_oracle's oscillators).
+# not see) splits by O(√ε ‖H‖) under roundoff: its closed-loop image came out at -6.7e-10
+# ‖A - S P‖_F in one build of XLA (unoptimised) and as no solution in another (test_oracle's
+# oscillators).
 _RESIDUAL_RTOL = 1e-8
 _MARGIN_RTOL = 1e-7
 _PSD_RTOL = 1e-8
