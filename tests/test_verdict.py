@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import rfjax
-from rfjax import learner, rotorcraft
+from rfjax import rotorcraft
 from rfjax.experiments import verdict_study
 from rfjax.learner import DEFAULT_ACCURACY, LearningError, Status
 
@@ -15,18 +15,6 @@ KEY = jax.random.PRNGKey(0)
 # What `converged` promises (documented in the README's "Reading the verdict"): a true
 # relative gain error within this many times the requested accuracy.
 CONVERGED_BOUND = 10.0
-
-
-def numpy_verdict(data, result, R):
-    """numpy's rank and condition number of each problem's column-scaled regressor at the returned K."""
-    ranks, conds = [], []
-    for i in range(result.K.shape[0]):
-        one = jax.tree.map(lambda x, i=i: x[i, 0] if x.ndim > 1 else x[i], data._replace(gamma=data.gamma[:, 0]))
-        M, _ = learner.regressor(one, result.K[i], R[i])
-        rank, cond = verdict_study.numpy_rank_cond(np.asarray(M))
-        ranks.append(rank)
-        conds.append(cond)
-    return np.array(ranks), np.array(conds)
 
 
 def assert_rank_and_cond_agree(result, ranks, conds):
@@ -94,7 +82,7 @@ def test_random_plants_with_short_windows_are_not_converged_when_wrong():
     assert np.all(status[error > 1e-4] != Status.CONVERGED)
     assert np.all(error[status == Status.CONVERGED] <= CONVERGED_BOUND * DEFAULT_ACCURACY)
     assert np.sum(error > 1e-4) >= 3  # the case still has teeth
-    assert_rank_and_cond_agree(result, *numpy_verdict(data, result, R))
+    assert_rank_and_cond_agree(result, *verdict_study.numpy_verdicts(data, result.K, R))
 
 
 def test_a_stiff_plant_on_a_short_window_is_rank_deficient_not_a_wrong_fixed_point():

@@ -86,12 +86,25 @@ def numpy_rank_cond(M: np.ndarray) -> tuple[int, float]:
     return int(np.linalg.matrix_rank(scaled)), cond
 
 
-def evaluate(f: Family, key, method: str = "qr") -> list[dict]:
-    """Learn every problem of ``f``; one row per problem with the truth, the verdict and numpy's SVD."""
+def numpy_verdicts(data, K, R) -> tuple[np.ndarray, np.ndarray]:
+    """numpy's rank and condition number (:func:`numpy_rank_cond`) of each problem's regressor at ``K [count, m, n]``.
+
+    ``data`` as ``learn_lqr`` returns it (one γ per problem, ``[count, 1, ...]``), ``R [count, m, m]``.
+    """
     import jax
 
-    import rfjax
     from rfjax import learner
+
+    # Every problem's regressor from one compiled call (one at a time, each of its operations compiled anew).
+    problems = jax.tree.map(lambda x: x[:, 0] if x.ndim > 1 else x, data._replace(gamma=data.gamma[:, 0]))
+    regressors = np.asarray(jax.jit(jax.vmap(learner.regressor))(problems, K, R)[0])
+    ranks, conds = zip(*(numpy_rank_cond(M) for M in regressors))
+    return np.array(ranks), np.array(conds)
+
+
+def evaluate(f: Family, key, method: str = "qr") -> list[dict]:
+    """Learn every problem of ``f``; one row per problem with the truth, the verdict and numpy's SVD."""
+    import rfjax
 
     count, n, _ = f.A.shape
     Q = np.eye(n)
@@ -102,12 +115,9 @@ def evaluate(f: Family, key, method: str = "qr") -> list[dict]:
     )  # fmt: skip
     K_true = np.asarray(rfjax.discounted_lqr(f.A, f.B, Q, f.R, f.gamma)[1])
     error = np.asarray(rfjax.oracle.gain_error(result.K, K_true))
-    # Every problem's regressor from one compiled call (one at a time, each of its operations compiled anew).
-    problems = jax.tree.map(lambda x: x[:, 0] if x.ndim > 1 else x, data._replace(gamma=data.gamma[:, 0]))
-    regressors = np.asarray(jax.jit(jax.vmap(learner.regressor))(problems, result.K, f.R)[0])
+    ranks, conds = numpy_verdicts(data, result.K, f.R)
     rows = []
     for i in range(count):
-        rank, cond = numpy_rank_cond(regressors[i])
         rows.append(
             {
                 "n": n,
@@ -122,8 +132,8 @@ def evaluate(f: Family, key, method: str = "qr") -> list[dict]:
                 "rank": int(result.stats.rank[i]),
                 "unknowns": int(result.stats.unknowns[i]),
                 "cond": float(result.stats.cond[i]),
-                "numpy_rank": rank,
-                "numpy_cond": cond,
+                "numpy_rank": int(ranks[i]),
+                "numpy_cond": float(conds[i]),
                 "identifiable": int(np.sum(result.identifiable[i])),
             }
         )
