@@ -11,6 +11,7 @@ from rfjax import oracle, rotorcraft
 from rfjax.certificate import (
     CertificateStatus,
     Verdict,
+    _smallest_eigenpair,
     certify,
     gamma_critical_from_data,
     rediscount,
@@ -92,6 +93,27 @@ def test_near_the_boundary_the_verdict_may_be_undecided_but_never_wrong():
     verdict = np.asarray(cert.verdict)
     assert np.all(verdict[np.abs(truth) > 1e-3] != Verdict.UNDECIDED)
     assert np.any(verdict == Verdict.UNDECIDED)  # the band exists: |max Re λ| ~ 1e-9 is not decided
+
+
+def test_the_smallest_eigenpair_in_closed_form_matches_lapack():
+    """The 2 × 2 closed form of every test of the z and ψ channels, against numpy's eigh, degenerate cases included."""
+    rng = np.random.default_rng(7)
+    S = rng.normal(size=(200, 2, 2)) * np.logspace(-6, 6, 200)[:, None, None]
+    S = S + np.swapaxes(S, -1, -2)
+    S[:3] = [np.eye(2), np.diag([2.0, -1.0]), [[1.0, 1e-300], [1e-300, 1.0]]]  # equal, diagonal, nearly equal
+    S[3] = [[1.0, 1e-9], [1e-9, 1.0 + 1e-12]]  # an off-diagonal entry above the diagonal's gap
+    lam, vec = jax.vmap(_smallest_eigenpair)(jnp.asarray(S))
+    lam_ref = np.linalg.eigvalsh(S)[:, 0]
+    size = np.linalg.norm(S, axis=(-1, -2))
+    assert np.all(np.abs(np.asarray(lam) - lam_ref) <= 4 * np.finfo(float).eps * size)
+    np.testing.assert_allclose(np.linalg.norm(vec, axis=-1), 1.0, rtol=1e-14)
+    residual = np.einsum("bij,bj->bi", S, vec) - np.asarray(lam)[:, None] * np.asarray(vec)
+    assert np.all(np.linalg.norm(residual, axis=-1) <= 8 * np.finfo(float).eps * size)
+    lam4, vec4 = _smallest_eigenpair(jnp.asarray(S[10, :1, :1]))  # s = 1, and s > 2 through eigh
+    assert float(lam4) == S[10, 0, 0] and float(vec4[0]) == 1.0
+    S4 = rng.normal(size=(4, 4))
+    lam4, vec4 = _smallest_eigenpair(jnp.asarray(S4 + S4.T))
+    assert np.isclose(float(lam4), np.linalg.eigvalsh(S4 + S4.T)[0], rtol=1e-13)
 
 
 def test_rediscounted_data_learn_the_gain_of_another_discount():
