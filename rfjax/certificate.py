@@ -69,13 +69,22 @@ BRACKET_RTOL = 1e-3
 class Verdict(enum.IntEnum):
     """What the data say about A + B K: ``Verdict(code).label`` is 'stable', 'unstable' or 'undecided'."""
 
-    STABLE = 0  # a certified P ≻ 0 at some γ_e < 0: max Re λ < γ_e/2 < 0
-    UNSTABLE = 1  # a certified indefinite P at some γ_e > 0: max Re λ > γ_e/2 > 0
+    STABLE = 0  # a certified P ≻ 0 at some γ_e ≤ 0: max Re λ < γ_e/2 ≤ 0 (γ_e = 0: Lyapunov's theorem)
+    UNSTABLE = 1  # a certified indefinite P at some γ_e ≥ 0: max Re λ > γ_e/2 ≥ 0 (the inertia theorem)
     UNDECIDED = 2  # neither: the abscissa is within the data's band of 0, or the data are unusable
 
     @property
     def label(self) -> str:
         return self.name.lower()
+
+
+def verdict_of_bracket(low, high):
+    """The :class:`Verdict` codes of brackets ``low < max Re λ < high``: stable where high ≤ 0, unstable where low ≥ 0.
+
+    Both ends are strict (a certified P at γ_e bounds the abscissa strictly on its side of
+    γ_e/2), so the plain Lyapunov test at γ_e = 0 decides on its own.
+    """
+    return jnp.where(high <= 0, Verdict.STABLE, jnp.where(low >= 0, Verdict.UNSTABLE, Verdict.UNDECIDED)).astype(jnp.int32)
 
 
 class CertificateStatus(enum.IntEnum):
@@ -215,6 +224,12 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
     w2 = jnp.asarray(off_diagonal_weights(s), K.dtype)
     level = _noise_level_factor(dof) / jnp.sqrt(jnp.maximum(dof, 1).astype(K.dtype))
     L_norm = jnp.linalg.norm(L)
+    # The size of L̂'s own error: column j of δL̂ is the map of δ column j's coefficient error
+    # R⁻¹ ε_j, so E‖δL̂‖_F² = ‖J R⁻¹‖_F² Σ_j σ_j² (J: coefficient error -> operator error).
+    J_adjoint = jax.vmap(lambda row: adjoint(row)[0])(eye)  # [nv, m s + nv]: row i is Jᵀ e_i
+    propagated = jsl.solve_triangular(ident.triangle, J_adjoint.T, trans="T", lower=False)  # R⁻ᵀ Jᵀ
+    column_sigma = level * jnp.linalg.norm(ident.residual_block, axis=0) * ident.delta_scale
+    operator_error = jnp.linalg.norm(propagated) * jnp.linalg.norm(column_sigma)
 
     def test(gamma_e):
         """(certified P ≻ 0, certified indefinite) for the Lyapunov equation at γ_e."""
@@ -233,7 +248,12 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
         spread = jnp.linalg.norm(jsl.solve_triangular(ident.triangle, through, trans="T", lower=False))
         roundoff = nv * eps * jnp.linalg.norm(sensitivity) * (jnp.linalg.norm(shifted) + cond * L_norm) * jnp.linalg.norm(p)
         margin = CONFIDENCE_FACTOR * sigma * spread + roundoff
-        ok = jnp.isfinite(lam) & jnp.isfinite(margin)
+        # The margin is first order: it holds only while L̂'s error cannot carry a singular point
+        # of L̂ - γ_e across γ_e, ‖δL̂‖₂ ‖(L̂ - γ_e)⁻¹‖₂ < 1 (both bounded by their Frobenius
+        # norms). Nearer, P's inertia can flip beyond any first-order margin: without this
+        # condition 52 of 6,400 brackets on noisy random plants missed the truth (DESIGN §8).
+        linear = operator_error * jnp.linalg.norm(inverse) < 1.0
+        ok = jnp.isfinite(lam) & jnp.isfinite(margin) & linear
         return ok & (lam > margin), ok & (lam < -margin)
 
     offsets = scale * jnp.asarray(LADDER, K.dtype)
@@ -247,7 +267,7 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
     status = jnp.where(finite & jnp.isfinite(abscissa), status, CertificateStatus.NON_FINITE).astype(jnp.int32)
     usable = (status == CertificateStatus.CERTIFIED) & consistent
     low, high = jnp.where(usable, low, -jnp.inf), jnp.where(usable, high, jnp.inf)
-    verdict = jnp.where(high < 0, Verdict.STABLE, jnp.where(low > 0, Verdict.UNSTABLE, Verdict.UNDECIDED))
+    verdict = verdict_of_bracket(low, high)
     stats = CertificateStats(rank.astype(jnp.int32), jnp.asarray(mn + nv, jnp.int32), cond, consistent)
     estimate = jnp.clip(abscissa, low, high)  # the tests are sharper than the 12 × 12 reading
     return Certificate(

@@ -17,7 +17,7 @@ from rfjax.certificate import (
     rediscount,
     refine_gamma_critical,
 )
-from rfjax.data import DataSettings
+from rfjax.data import DataSettings, MeasurementNoise
 from rfjax.learner import Status, learn
 from rfjax.rollout import collect_problems
 from rfjax.sweep import sweep_keys
@@ -93,6 +93,31 @@ def test_near_the_boundary_the_verdict_may_be_undecided_but_never_wrong():
     verdict = np.asarray(cert.verdict)
     assert np.all(verdict[np.abs(truth) > 1e-3] != Verdict.UNDECIDED)
     assert np.any(verdict == Verdict.UNDECIDED)  # the band exists: |max Re λ| ~ 1e-9 is not decided
+
+
+@pytest.mark.parametrize("noise", [1e-6, 1e-4])
+def test_with_measurement_noise_the_bracket_holds_the_true_abscissa(noise):
+    """Noisy X and u on random plants, gains from near the behaviour policy out to unstable ones.
+
+    The case behind the certificate's linear-range condition: without it, 25 of these 320
+    brackets missed the truth at σ = 1e-6 (by up to 1e-4 s⁻¹), and 25 at σ = 1e-4 (by up to 0.22).
+    """
+    rng = np.random.default_rng(104)
+    count, n, m = 8, 4, 2
+    A = rng.normal(size=(count, n, n)) / np.sqrt(n) + 0.3 * np.eye(n)
+    B = rng.normal(size=(count, n, m))
+    K0 = np.asarray(oracle.discounted_lqr(A, B, np.eye(n), np.eye(m), 0.0)[1])
+    X0 = rng.normal(size=(count, SETTINGS.episodes, n))
+    eye = np.broadcast_to(np.eye(n), (count, n, n))
+    K = K0[:, None] + rng.normal(size=(count, 40, m, n)) * np.geomspace(1e-3, 2.0, 40)[None, :, None, None]
+    truth = _abscissa(A[:, None], B[:, None], K)
+    data = collect_problems(A, B, eye, eye, K0, X0, jnp.full((count, 1), 0.5), jax.random.PRNGKey(4), SETTINGS,
+                            noise=MeasurementNoise(noise, noise, 0.0))  # fmt: skip
+    cert = certify(data, K)
+    _never_wrong(cert, truth)
+    decided = np.asarray(cert.verdict) != Verdict.UNDECIDED
+    if noise == 1e-6:  # the band is still narrow: nearly every gain away from the boundary is decided
+        assert np.mean(decided[np.abs(truth) > 1e-2]) > 0.9
 
 
 def test_the_smallest_eigenpair_in_closed_form_matches_lapack():

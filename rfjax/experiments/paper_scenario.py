@@ -206,7 +206,7 @@ def _certify_episodes(s: Scenario, values, gammas, episodes, data) -> dict:
     oracle's exact :func:`rfjax.oracle.critical_discount`, [5].
     """
     from rfjax import certify, gamma_critical_from_data, oracle
-    from rfjax.certificate import Certificate, Verdict
+    from rfjax.certificate import Certificate, verdict_of_bracket
     from rfjax.tracking import TRACKING_BLOCKS
 
     if values["learner"] == "channels":
@@ -220,7 +220,7 @@ def _certify_episodes(s: Scenario, values, gammas, episodes, data) -> dict:
             "abscissa": by_channel["abscissa"].max(axis=0),
             "low": low,
             "high": high,
-            "verdict": np.where(high < 0, Verdict.STABLE, np.where(low > 0, Verdict.UNSTABLE, Verdict.UNDECIDED)),
+            "verdict": np.asarray(verdict_of_bracket(low, high)),
             "status": by_channel["status"].max(axis=0),
         }
     else:
