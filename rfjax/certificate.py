@@ -50,9 +50,9 @@ from .learner import (
 # closed loop's own rate); γ_e = α̂, halfway between the estimate and 0, the test that decides
 # the verdict with the widest distance from both singular points (the boundary γ_e = 2 α̂,
 # and γ_e = 0 where pairs of eigenvalues sum to 0); and γ_e = 0, the plain Lyapunov
-# certificate of stability. On random plants with measurement noise of 1e-4 (DESIGN §8) this
-# set of 10 left 86 of 1,600 gains with |max Re λ| > 1e-3 undecided, against 205 with the
-# 19 tests of the ladder 10^-k, k = 0..8, alone; on the default study's data no verdict changed.
+# certificate of stability. On random plants with measurement noise of 1e-4 (docs/certificate.md)
+# these 10 left 86 of 1,600 gains with |max Re λ| > 1e-3 undecided, against 205 with the 19
+# tests of the ladder 10^-k, k = 0..8, alone (both before the linear-range condition below).
 LADDER = 10.0 ** -np.arange(1.0, 8.0, 2.0)
 # A test decides when |λ_min(P)| exceeds this many standard deviations of its error (the
 # rows' error level already at its upper 99.9 % confidence bound) plus roundoff.
@@ -224,12 +224,10 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
     w2 = jnp.asarray(off_diagonal_weights(s), K.dtype)
     level = _noise_level_factor(dof) / jnp.sqrt(jnp.maximum(dof, 1).astype(K.dtype))
     L_norm = jnp.linalg.norm(L)
-    # The size of L̂'s own error: column j of δL̂ is the map of δ column j's coefficient error
-    # R⁻¹ ε_j, so E‖δL̂‖_F² = ‖J R⁻¹‖_F² Σ_j σ_j² (J: coefficient error -> operator error).
+    # J R⁻¹: how the rows' error ε, through the identification's triangle, moves L̂ p (J: the
+    # map from coefficient errors to operator errors, built from its adjoint row by row).
     J_adjoint = jax.vmap(lambda row: adjoint(row)[0])(eye)  # [nv, m s + nv]: row i is Jᵀ e_i
-    propagated = jsl.solve_triangular(ident.triangle, J_adjoint.T, trans="T", lower=False)  # R⁻ᵀ Jᵀ
-    column_sigma = level * jnp.linalg.norm(ident.residual_block, axis=0) * ident.delta_scale
-    operator_error = jnp.linalg.norm(propagated) * jnp.linalg.norm(column_sigma)
+    propagated = jsl.solve_triangular(ident.triangle, J_adjoint.T, trans="T", lower=False).T  # J R⁻¹
 
     def test(gamma_e):
         """(certified P ≻ 0, certified indefinite) for the Lyapunov equation at γ_e."""
@@ -248,11 +246,13 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
         spread = jnp.linalg.norm(jsl.solve_triangular(ident.triangle, through, trans="T", lower=False))
         roundoff = nv * eps * jnp.linalg.norm(sensitivity) * (jnp.linalg.norm(shifted) + cond * L_norm) * jnp.linalg.norm(p)
         margin = CONFIDENCE_FACTOR * sigma * spread + roundoff
-        # The margin is first order: it holds only while L̂'s error cannot carry a singular point
-        # of L̂ - γ_e across γ_e, ‖δL̂‖₂ ‖(L̂ - γ_e)⁻¹‖₂ < 1 (both bounded by their Frobenius
-        # norms). Nearer, P's inertia can flip beyond any first-order margin: without this
-        # condition 52 of 6,400 brackets on noisy random plants missed the truth (DESIGN §8).
-        linear = operator_error * jnp.linalg.norm(inverse) < 1.0
+        # The margin is first order: it holds only while P's own first-order error, δp =
+        # -(L̂ - γ_e)⁻¹ J R⁻¹ ε at the same confidence, is smaller than P. Nearer to a singular
+        # point of L̂ - γ_e, L̂'s error can carry that point across γ_e and flip P's inertia beyond
+        # any first-order margin: without this condition 52 of 6,400 brackets on noisy random
+        # plants missed the truth (DESIGN §8).
+        moved = CONFIDENCE_FACTOR * sigma * jnp.linalg.norm(inverse @ propagated)
+        linear = moved < jnp.linalg.norm(p)
         ok = jnp.isfinite(lam) & jnp.isfinite(margin) & linear
         return ok & (lam > margin), ok & (lam < -margin)
 
