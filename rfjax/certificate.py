@@ -225,7 +225,8 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
     level = _noise_level_factor(dof) / jnp.sqrt(jnp.maximum(dof, 1).astype(K.dtype))
     L_norm = jnp.linalg.norm(L)
     # J R⁻¹: how the rows' error ε, through the identification's triangle, moves L̂ p (J: the
-    # map from coefficient errors to operator errors, built from its adjoint row by row).
+    # map from coefficient errors to operator errors, built from its adjoint row by row). Every
+    # test uses it twice: for λ_min's spread and for P's own error.
     J_adjoint = jax.vmap(lambda row: adjoint(row)[0])(eye)  # [nv, m s + nv]: row i is Jᵀ e_i
     propagated = jsl.solve_triangular(ident.triangle, J_adjoint.T, trans="T", lower=False).T  # J R⁻¹
 
@@ -242,8 +243,7 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
         # δλ_min = -gᵀ(L̂ - γ_e)⁻¹ δL̂ p; δL̂ p maps the rows' error ε (white, at the level of p's
         # residual) through the identification's triangle: δcoef = R⁻¹ ε.
         sigma = level * jnp.linalg.norm(ident.residual_block @ (ident.delta_scale * p))
-        (through,) = adjoint(sensitivity)
-        spread = jnp.linalg.norm(jsl.solve_triangular(ident.triangle, through, trans="T", lower=False))
+        spread = jnp.linalg.norm(propagated.T @ sensitivity)  # ‖R⁻ᵀ Jᵀ (L̂ - γ_e)⁻ᵀ g‖
         roundoff = nv * eps * jnp.linalg.norm(sensitivity) * (jnp.linalg.norm(shifted) + cond * L_norm) * jnp.linalg.norm(p)
         margin = CONFIDENCE_FACTOR * sigma * spread + roundoff
         # The margin is first order: it holds only while P's own first-order error, δp =
