@@ -257,7 +257,7 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
         return ok & (lam > margin), ok & (lam < -margin)
 
     offsets = scale * jnp.asarray(LADDER, K.dtype)
-    alphas = jnp.concatenate([abscissa + offsets, abscissa - offsets, jnp.stack([0.5 * abscissa, 0.0 * abscissa])])
+    alphas = jnp.concatenate([abscissa + offsets, abscissa - offsets, jnp.stack([0.5 * abscissa, jnp.zeros_like(abscissa)])])
     pd, indefinite = jax.vmap(test)(2.0 * alphas)
     high = jnp.min(jnp.where(pd, alphas, jnp.inf))
     low = jnp.max(jnp.where(indefinite, alphas, -jnp.inf))
@@ -271,7 +271,7 @@ def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) 
     stats = CertificateStats(rank.astype(jnp.int32), jnp.asarray(mn + nv, jnp.int32), cond, consistent)
     estimate = jnp.clip(abscissa, low, high)  # the tests are sharper than the 12 × 12 reading
     return Certificate(
-        jnp.where(status == CertificateStatus.NON_FINITE, jnp.nan, estimate), low, high, verdict.astype(jnp.int32), status,
+        jnp.where(status == CertificateStatus.NON_FINITE, jnp.nan, estimate), low, high, verdict, status,
         stats,
     )  # fmt: skip
 

@@ -134,8 +134,8 @@ def test_the_smallest_eigenpair_in_closed_form_matches_lapack():
     np.testing.assert_allclose(np.linalg.norm(vec, axis=-1), 1.0, rtol=1e-14)
     residual = np.einsum("bij,bj->bi", S, vec) - np.asarray(lam)[:, None] * np.asarray(vec)
     assert np.all(np.linalg.norm(residual, axis=-1) <= 8 * np.finfo(float).eps * size)
-    lam4, vec4 = _smallest_eigenpair(jnp.asarray(S[10, :1, :1]))  # s = 1, and s > 2 through eigh
-    assert float(lam4) == S[10, 0, 0] and float(vec4[0]) == 1.0
+    lam1, vec1 = _smallest_eigenpair(jnp.asarray(S[10, :1, :1]))  # s = 1, and s > 2 through eigh
+    assert float(lam1) == S[10, 0, 0] and float(vec1[0]) == 1.0
     S4 = rng.normal(size=(4, 4))
     lam4, vec4 = _smallest_eigenpair(jnp.asarray(S4 + S4.T))
     assert np.isclose(float(lam4), np.linalg.eigvalsh(S4 + S4.T)[0], rtol=1e-13)
