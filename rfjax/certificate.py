@@ -186,7 +186,7 @@ def _smallest_eigenpair(S):
     if s == 1:
         return S[0, 0], jnp.ones(1, S.dtype)
     if s > 2:
-        lam, vec = jnp.linalg.eigh(S)
+        vec, lam = jax.lax.linalg.eigh(S, symmetrize_input=False)  # S is symmetric by construction (unvech)
         return lam[0], vec[:, 0]
     a, b, c = S[0, 0], S[0, 1], S[1, 1]
     lam = 0.5 * (a + c) - jnp.hypot(0.5 * (a - c), b)
@@ -438,8 +438,9 @@ def _gamma_critical(gammas, verdict, abscissa) -> GammaCritical:
 
 
 def refine_gamma_critical(
-    data: BellmanData, R, gammas, K, certificate: Certificate, *, states: int, steps: int = 3, search_steps: int = 4
-) -> GammaCritical:
+    data: BellmanData, R, gammas, K, certificate: Certificate, *, states: int, steps: int = 6, search_steps: int = 4,
+    needed_below=None,
+) -> GammaCritical:  # fmt: skip
     """:func:`gamma_critical_from_data`, then narrowed by learning and certifying between the grid's points.
 
     ``data`` (batch ``[...]``) and ``K [..., G, m, n]`` (the full gains learned from them at
@@ -456,14 +457,22 @@ def refine_gamma_critical(
     - where γ_c is bracketed between a certified-stable and a certified-unstable gain,
       ``steps`` steps of regula falsi (Illinois) on the certified abscissa in log γ narrow it.
 
-    Elsewhere the grid's answer stands. Learning options are the learner's defaults.
+    Regula falsi stops at a relative width of ``BRACKET_RTOL`` or at a probe within the band
+    of 0. ``needed_below`` (``[...]``, default inf) skips problems whose γ_c cannot be below it: of
+    a plant made of blocks (the rotorcraft's channels), only the block with the smallest γ_c
+    counts, so every block whose grid bracket starts at or above another's certified-unstable
+    γ keeps the grid's answer. Elsewhere the grid's answer stands. Learning options are the
+    learner's defaults.
     """
     found = gamma_critical_from_data(gammas, certificate)
     batch = tuple(np.shape(data.max_abs_state))
     if tuple(np.shape(K))[: len(batch) + 1] != batch + (len(gammas),):
         raise ValueError(f"K: must be [..., {len(gammas)}, m, n] with the data's batch {batch} in front, got {np.shape(K)}")
+    needed_below = jnp.full(batch, jnp.inf) if needed_below is None else jnp.asarray(needed_below, jnp.float64)
+    if needed_below.shape != batch:
+        raise ValueError(f"needed_below: must have the data's batch shape {batch}, got {needed_below.shape}")
     return _refine(data, jnp.asarray(R, jnp.float64), jnp.asarray(gammas, jnp.float64), jnp.asarray(K), certificate.abscissa,
-                   found, steps=int(steps), search_steps=int(search_steps), states=int(states))  # fmt: skip
+                   found, needed_below, steps=int(steps), search_steps=int(search_steps), states=int(states))  # fmt: skip
 
 
 class _Probe(NamedTuple):
@@ -494,17 +503,23 @@ def _parabola_vertex(x, f):
     return jnp.where(den > 0, x[1] - 0.5 * num / jnp.where(den > 0, den, 1.0), x[1])
 
 
+def _interpolated(b: _Bracket):
+    """Where the certified abscissa, linear in log γ between the bracket's ends, crosses 0 (log γ)."""
+    t = jnp.clip(-b.a_lo / (b.a_hi - b.a_lo), 0.0, 1.0)
+    return jnp.log(b.lo) + t * (jnp.log(b.hi) - jnp.log(b.lo))
+
+
 @partial(jax.jit, static_argnames=("steps", "search_steps", "states"))
-def _refine(data, R, gammas, K, abscissa, found: GammaCritical, *, steps, search_steps, states) -> GammaCritical:
+def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, *, steps, search_steps, states):
     batch = data.max_abs_state.shape
     size, G = math.prod(batch), gammas.shape[0]
-    flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), (data, K, abscissa, found))
+    flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), (data, K, abscissa, found, needed_below))
     weight = jnp.eye(states)
     rtol = default_rank_rtol(data.delta_xx.shape[-2], vech_size(states) + K.shape[-2] * states)
     log_grid = jnp.log(gammas)
 
     def one(args):
-        data, K, abscissa, found = args
+        data, K, abscissa, found, needed_below = args
         g0 = jnp.argmin(data.gamma)
         delta0, ixx0, ixu0, cost0, gamma0 = (
             x[g0] for x in (data.delta_xx, data.int_xx, data.int_xu, data.int_cost, data.gamma)
@@ -525,8 +540,8 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, *, steps, search
         peaked = ((abscissa[1:-1] >= abscissa[:-2]) & (abscissa[1:-1] >= abscissa[2:]) & (gammas[2:] <= found.low)
                   & (abscissa[1:-1] > -EXCURSION_REACH))  # fmt: skip
         k = interior[jnp.argmax(jnp.where(peaked, abscissa[1:-1], -jnp.inf))] if G > 2 else 0
-        searching = (G > 2) & jnp.any(peaked) & ~jnp.isfinite(found.high)
         pick = jnp.clip(k + jnp.arange(-1, 2), 0, G - 1)
+        searching = (G > 2) & jnp.any(peaked) & ~jnp.isfinite(found.high) & (gammas[pick[0]] < needed_below)
         nan, unit, zero = jnp.asarray(jnp.nan), jnp.asarray(1.0), jnp.asarray(0)
 
         # Both searches are while loops whose condition skips the work where there is none.
@@ -563,7 +578,7 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, *, steps, search
         # The grid's own bracket: a certified-stable point next to the first certified-unstable one.
         hi_index = jnp.clip(jnp.searchsorted(gammas, found.high), 0, G - 1)
         lo_index = jnp.clip(hi_index - 1, 0, G - 1)
-        on_grid = jnp.isfinite(found.high) & (found.low > 0) & (gammas[lo_index] == found.low)
+        on_grid = jnp.isfinite(found.high) & (found.low > 0) & (gammas[lo_index] == found.low) & (found.low < needed_below)
         grid = _Bracket(found.low, found.high, abscissa[lo_index], abscissa[hi_index], K[lo_index], unit, unit, zero, nan)
         bracket = jax.tree.map(lambda a, b: jnp.where(excursion, a, b), from_search, grid)
 
@@ -591,9 +606,7 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, *, steps, search
             return bracketed & (state[0] < steps) & jnp.isnan(b.estimate) & (b.hi > (1.0 + BRACKET_RTOL) * b.lo)
 
         _, b = jax.lax.while_loop(more, lambda s: (s[0] + 1, falsi_step(s[1])), (0, bracket))
-        t = jnp.clip(-b.a_lo / (b.a_hi - b.a_lo), 0.0, 1.0)
-        interpolated = jnp.exp(jnp.log(b.lo) + t * (jnp.log(b.hi) - jnp.log(b.lo)))
-        narrowed = GammaCritical(jnp.where(jnp.isnan(b.estimate), interpolated, b.estimate), b.lo, b.hi)
+        narrowed = GammaCritical(jnp.where(jnp.isnan(b.estimate), jnp.exp(_interpolated(b)), b.estimate), b.lo, b.hi)
         return jax.tree.map(lambda a, b: jnp.where(bracketed, a, b), narrowed, found)
 
     out = jax.lax.map(one, flat)

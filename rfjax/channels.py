@@ -4,10 +4,11 @@ Channels. A, B and C are block diagonal (x, y, z, ψ; DESIGN §1). With diagonal
 Q = diag(q), R = diag(r) the follower's discounted ARE splits into four independent
 channel AREs (4 states for x and y, 2 for z and ψ), and so does K_f: the closed loop's
 spectral abscissa α(γ) = max Re λ(A + B K_f(γ)) is the largest of the four channel
-abscissae, and γ_c the smallest of the four channel γ_c. Every function here solves the
-channels with :func:`rfjax.oracle.discounted_lqr`, at a fraction of the cost of the
-12-state problem (whose CARE tangent is a Lyapunov solve in 144 unknowns, not 16); the
-tests check the results against the 12-state oracle.
+abscissae, and γ_c the smallest of the four channel γ_c. The functions here solve the
+channels with the oracle's solvers (:func:`rfjax.oracle.discounted_lqr`, the Hamiltonian's
+eigenvalues for γ_c, :func:`rfjax.oracle.tracking_lqr_for_leader` for the tracker), at a
+fraction of the cost of the 12-state problem (whose CARE tangent is a Lyapunov solve in 144
+unknowns, not 16); the tests check the results against the 12-state oracle.
 
 The z and ψ channels never lose stability. For q̈ = a1 q + a2 q̇ + b u with the output q,
 the (2,2) entry of the discounted ARE gives P12 = β P22² / 2 + (γ/2 - a2) P22 > 0
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _checks, oracle
 from ._defaults import GAMMA_MAX
@@ -76,6 +78,37 @@ def split(A, B, C, q, r, groups=ALL_CHANNELS):
     return out
 
 
+# The leader along one axis j: ς_j (position) and ς_{j+4} (velocity), with ς̇_j = ς_{j+4} (eq. 6).
+AXIS_LEADER = (np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[1.0, 0.0]]))
+
+
+def tracking_gains(A, B, C, q, r, gamma) -> oracle.TrackingGain:
+    """``oracle.tracking_lqr(A, B, C, diag(q), diag(r), γ)``, solved channel by channel.
+
+    With diagonal weights the augmented ARE (16) splits like the follower's: channel j's
+    tracker sees its plant states and the leader's axis j (ς_j, ς_{j+4}). Four problems of
+    6, 6, 4 and 4 states instead of one of 20, assembled into the whole ``K_f [..., 4, 12]``,
+    ``K_s [..., 4, 8]`` and ``D [..., 20, 20]`` (zero across channels). ``A [..., 12, 12]``,
+    ``B [..., 12, 4]``, ``C [..., 4, 12]``, ``q``, ``r`` ``[4]``, ``gamma [...]`` (> 0).
+    """
+    gamma = jnp.asarray(gamma, jnp.float64)
+    A_s, C_s = AXIS_LEADER
+    parts = []
+    for group, (A_c, B_c, C_c, Q_c, R_c) in zip(ALL_CHANNELS, split(A, B, C, jnp.asarray(q), jnp.asarray(r))):
+        gain = oracle.tracking_lqr_for_leader(A_c, B_c, C_c, Q_c, R_c, gamma[..., None], A_s, C_s)  # [..., 2, ...]
+        parts.extend((channel, jax.tree.map(lambda x, k=k: x[..., k, :, :], gain)) for k, channel in enumerate(group))
+    batch = parts[0][1].K_f.shape[:-2]
+    n, m = A.shape[-1], B.shape[-1]
+    k = n + 2 * m
+    K_f, K_s, D = jnp.zeros(batch + (m, n)), jnp.zeros(batch + (m, 2 * m)), jnp.zeros(batch + (k, k))
+    for (first, end, j), gain in parts:
+        K_f = K_f.at[..., j, first:end].set(gain.K_f[..., 0, :])
+        K_s = K_s.at[..., j, np.array([j, m + j])].set(gain.K_s[..., 0, :])
+        states = np.r_[first:end, n + j, n + m + j]
+        D = D.at[..., states[:, None], states[None, :]].set(gain.D)
+    return oracle.TrackingGain(K_f, K_s, D)
+
+
 def _split_theta(theta, q, r, groups):
     return split(*matrices(RotorcraftParams.from_array(theta)), q, r, groups)
 
@@ -102,8 +135,16 @@ def _lateral_abscissa(theta, gamma, q, r):
 
 
 def critical_discounts(theta, q, r, gamma_max, groups=(LATERAL,)):
-    """γ_c of every channel of ``groups`` ``[..., 2 per group]`` by ``oracle.critical_discount``."""
-    found = [oracle.critical_discount(A, B, C, Q, R, gamma_max) for A, B, C, Q, R in _split_theta(theta, q, r, groups)]
+    """γ_c of every channel of ``groups`` ``[..., 2 per group]`` by ``oracle.critical_discount``.
+
+    α(γ) comes from the Hamiltonian's eigenvalues (``margin="hamiltonian"``), 2.7 times
+    cheaper than the CARE's gain (bench/sweep_draw.py) and exact here: every channel is controllable (its input
+    drives the attitude, the attitude the position) and observable from its position.
+    """
+    found = [
+        oracle.critical_discount(A, B, C, Q, R, gamma_max, margin="hamiltonian")
+        for A, B, C, Q, R in _split_theta(theta, q, r, groups)
+    ]
     return jnp.concatenate(found, -1)
 
 

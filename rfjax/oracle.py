@@ -295,7 +295,6 @@ class TrackingGain(NamedTuple):
         return jnp.concatenate([self.K_f, self.K_s], -1)
 
 
-@jax.jit
 def tracking_lqr(A, B, C, Q, R, gamma) -> TrackingGain:
     """Solution of the augmented discounted ARE (16), block by block.
 
@@ -304,9 +303,14 @@ def tracking_lqr(A, B, C, Q, R, gamma) -> TrackingGain:
     D22 a Lyapunov equation. Equal to ``discounted_lqr`` on ``tracking_system``, at a
     fraction of the cost. Needs γ > 0 (at γ = 0 the leader part of D is unbounded).
     """
-    A, B, C, Q, R = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, C, Q, R))
+    return tracking_lqr_for_leader(A, B, C, Q, R, gamma, *leader_matrices(jnp.float64))
+
+
+@jax.jit
+def tracking_lqr_for_leader(A, B, C, Q, R, gamma, A_s, C_s) -> TrackingGain:
+    """:func:`tracking_lqr` for any leader ς̇ = A_s ς, y_r = C_s ς (``A_s [r, r]``, ``C_s [p, r]``), e.g. one axis of it."""
+    A, B, C, Q, R, A_s, C_s = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, C, Q, R, A_s, C_s))
     gamma = jnp.asarray(gamma, dtype=jnp.float64)
-    A_s, C_s = leader_matrices(A.dtype)
 
     def one(A, B, C, Q, R, gamma):
         n, r = A.shape[-1], A_s.shape[-1]
@@ -403,10 +407,40 @@ def discount_bound(B, C, Q, R) -> jax.Array:
     return 2.0 * jnp.linalg.norm(M, ord=2, axis=(-2, -1))
 
 
-@partial(jax.jit, static_argnames=("grid_points", "bisection_steps"))
+def optimal_abscissa(A, B, Q, R, gamma) -> jax.Array:
+    """max Re λ(A + B K(γ)) of the discounted-LQR gain K(γ), from the Hamiltonian's eigenvalues, without the CARE.
+
+    The closed loop of the stabilising solution, A - γ/2 I + B K, has as eigenvalues the n
+    stable eigenvalues of H = [[A - γ/2 I, -B R⁻¹ Bᵀ], [-Q, -(A - γ/2 I)ᵀ]], whose spectrum is
+    symmetric about the imaginary axis. So the abscissa is γ/2 plus the n-th smallest real
+    part of λ(H): one eigenvalue problem of size 2n instead of a CARE and a closed-loop
+    eigenvalue problem. It equals ``closed_loop_abscissa(A, B, discounted_lqr(A, B, Q, R, γ)[1])``
+    where (A - γ/2 I, B) is stabilisable and Q sees every mode of A - γ/2 I on or right of the
+    imaginary axis (then the stabilising solution is the PSD one the CARE returns); every
+    rotorcraft channel is controllable and observable from its position, so there it holds
+    for every γ (tested against the CARE). ``A [..., n, n]``, ``B [..., n, m]``, ``Q [..., n, n]``,
+    ``R [..., m, m]``, ``gamma [...]``.
+    """
+    A, B, Q, R = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, Q, R))
+    gamma = jnp.asarray(gamma, dtype=jnp.float64)
+    n = A.shape[-1]
+    shifted = _shift(A, gamma)
+    S = B @ jnp.linalg.solve(R, jnp.swapaxes(B, -1, -2))
+    batch = jnp.broadcast_shapes(shifted.shape[:-2], S.shape[:-2], Q.shape[:-2])
+    shifted, S, Q = (jnp.broadcast_to(x, batch + x.shape[-2:]) for x in (shifted, S, Q))
+    H = jnp.concatenate([jnp.concatenate([shifted, -S], -1), jnp.concatenate([-Q, -jnp.swapaxes(shifted, -1, -2)], -1)], -2)
+    real = jnp.sort(jnp.linalg.eigvals(H).real, axis=-1)
+    return 0.5 * gamma + real[..., n - 1]
+
+
+MARGINS = ("care", "hamiltonian")
+
+
+@partial(jax.jit, static_argnames=("grid_points", "bisection_steps", "margin"))
 def critical_discount(
-    A, B, C, Q, R, gamma_max=GAMMA_MAX, grid_points: int = 96, bisection_steps: int = 60, peak_steps: int = 24
-) -> jax.Array:
+    A, B, C, Q, R, gamma_max=GAMMA_MAX, grid_points: int = 96, bisection_steps: int = 60, peak_steps: int = 24,
+    margin: str = "care",
+) -> jax.Array:  # fmt: skip
     """Exact critical discount γ_c [...]: the smallest γ at which A + B K_f(γ) stops being Hurwitz.
 
     K_f(γ) is the discounted-LQR gain of the follower (eq. 19). The margin
@@ -418,15 +452,24 @@ def critical_discount(
     then refined by bisection. ``inf`` when the loop stays Hurwitz up to ``gamma_max``
     (typical of followers with fast attitude loops); ``0`` when it is not Hurwitz even at
     γ = 0. A γ without a stabilising solution (NaN gain) counts as not Hurwitz.
+
+    ``margin="care"`` evaluates α(γ) from the CARE's gain; ``"hamiltonian"`` from the
+    Hamiltonian's eigenvalues (:func:`optimal_abscissa`: several times cheaper, and equal where
+    its conditions hold, as on the rotorcraft's channels).
     """
+    if margin not in MARGINS:
+        raise ValueError(f"margin: must be one of {MARGINS}, got {margin!r}")
     A, B, C, Q, R = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, C, Q, R))
     gamma_max = jnp.asarray(gamma_max, dtype=jnp.float64)
+    by_care = margin == "care"
 
     def one(A, B, C, Q, R, gamma_max):
         Q_bar = C.T @ Q @ C
 
         def margin(gamma):
-            return closed_loop_abscissa(A, B, discounted_lqr(A, B, Q_bar, R, gamma)[1])
+            if by_care:
+                return closed_loop_abscissa(A, B, discounted_lqr(A, B, Q_bar, R, gamma)[1])
+            return optimal_abscissa(A, B, Q_bar, R, gamma)
 
         grid = jnp.concatenate([jnp.zeros(1), jnp.geomspace(1e-3, 1.0, grid_points - 1) * gamma_max])
         margins = jax.vmap(margin)(grid)

@@ -236,3 +236,11 @@ def test_gamma_critical_from_data_against_the_oracle(followers):
     assert finite.sum() >= 5
     assert np.all(np.abs(r_estimate[finite] / exact[finite] - 1) < 0.02), (r_estimate, exact)
     assert np.all(np.isinf(r_estimate[~finite]))
+    # Nothing needed below 0: every follower keeps the grid's answer, with no probe.
+    kept = refine_gamma_critical(
+        data, PAPER_R, grid, learned.K, cert, states=rotorcraft.N_STATE, needed_below=np.zeros(len(exact))
+    )
+    for got, want in zip(kept, found):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    with pytest.raises(ValueError, match="needed_below"):
+        refine_gamma_critical(data, PAPER_R, grid, learned.K, cert, states=rotorcraft.N_STATE, needed_below=np.zeros(2))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
-from rfjax import formation, oracle, rotorcraft
+from rfjax import formation, oracle, rotorcraft, tracking
 
 Q_PAPER, R_PAPER = 100.0 * np.eye(4), np.eye(4)
 
@@ -182,6 +182,24 @@ def test_tracking_lqr_equals_full_augmented_solve(gamma):
     assert X @ np.asarray(system.Q[0]) @ X == pytest.approx(e @ Q_PAPER @ e)
 
 
+def test_tracking_gains_channel_by_channel_equal_the_whole_augmented_solve():
+    from rfjax import channels
+
+    params, _ = rotorcraft.sample_draws(jax.random.PRNGKey(5), jnp.arange(6), 5)
+    A, B, C = (x[..., None, :, :] for x in rotorcraft.matrices(params))
+    gammas = np.array([0.05, 1.0, 12.0, 30.0])
+    q, r = np.array([100.0, 50.0, 100.0, 20.0]), np.array([1.0, 2.0, 1.0, 0.5])
+    whole = oracle.tracking_lqr(A, B, C, np.diag(q), np.diag(r), gammas)
+    split = channels.tracking_gains(A, B, C, q, r, gammas)
+    for field in ("K_f", "K_s", "D"):
+        a, b = np.asarray(getattr(whole, field)), np.asarray(getattr(split, field))
+        assert a.shape == b.shape == (6, 5, 4) + a.shape[-2:]
+        assert np.max(np.linalg.norm(a - b, axis=(-2, -1)) / np.linalg.norm(a, axis=(-2, -1))) < 1e-10, field
+    K = np.asarray(split.K)
+    for j, states in enumerate(block.states for block in tracking.TRACKING_BLOCKS):  # exact zeros across channels
+        assert np.all(np.delete(K[..., j, :], states, axis=-1) == 0.0)
+
+
 def test_regulator_equations_and_law_9():
     A, B, C = rotorcraft.matrices(rotorcraft.paper_followers())
     A_s, C_s = formation.leader_matrices(jnp.float64)
@@ -243,6 +261,33 @@ def test_critical_discount_brackets_the_loss_of_stability():
         assert scipy_margin(A[0], B[0], C[0], gamma) < 0
     for i in range(1, 5):
         assert scipy_margin(A[i], B[i], C[i], 500.0) < 0
+
+
+@pytest.mark.parametrize("n, m", [(2, 1), (4, 1), (6, 2)])
+def test_optimal_abscissa_from_the_hamiltonian_matches_scipys_care_gain(n, m):
+    rng = np.random.default_rng(40 + n)
+    A, B, Q, R, gamma = random_problems(rng, 24, n, m)  # Q ≻ 0: every mode observed; B generic: controllable
+    expected = []
+    for i in range(len(A)):
+        P = sl.solve_continuous_are(A[i] - gamma[i] / 2 * np.eye(n), B[i], Q[i], R[i])
+        expected.append(np.max(np.linalg.eigvals(A[i] - B[i] @ np.linalg.solve(R[i], B[i].T @ P)).real))
+    expected = np.array(expected)
+    got = np.asarray(oracle.optimal_abscissa(A, B, Q, R, gamma))
+    assert np.all(np.abs(got - expected) <= 1e-9 * (1.0 + np.abs(expected))), np.max(np.abs(got - expected))
+    assert np.any(expected > 0) and np.any(expected < 0)  # both sides of the boundary are in the sample
+
+
+def test_critical_discount_by_the_hamiltonian_equals_the_care_one_on_rotorcraft_channels():
+    from rfjax import channels
+
+    params, _ = rotorcraft.sample_draws(jax.random.PRNGKey(3), jnp.arange(12), 5)
+    ((A, B, C, Q, R),) = channels.split(*rotorcraft.matrices(params), np.full(4, 100.0), np.ones(4), (channels.LATERAL,))
+    by_care, by_hamiltonian = (np.asarray(oracle.critical_discount(A, B, C, Q, R, margin=m)) for m in oracle.MARGINS)
+    assert np.array_equal(np.isinf(by_care), np.isinf(by_hamiltonian)) and np.isfinite(by_care).sum() >= 10
+    finite = np.isfinite(by_care)
+    np.testing.assert_allclose(by_hamiltonian[finite], by_care[finite], rtol=1e-11)
+    with pytest.raises(ValueError, match="margin"):
+        oracle.critical_discount(A, B, C, Q, R, margin="lyapunov")
 
 
 def sweep_follower(draw: int, follower: int):

@@ -27,7 +27,7 @@ from .. import oracle
 from .._vech import vech_size
 from ..blocks import learn_blocks
 from ..certificate import Certificate, GammaCritical, Verdict, _certify, _gamma_critical, _refine
-from ..channels import critical_discounts
+from ..channels import critical_discounts, tracking_gains
 from ..data import DataSettings
 from ..formation import N_REF, leader_matrices
 from ..learner import DEFAULT_ACCURACY, default_rank_rtol, learn
@@ -95,13 +95,21 @@ def regulator_key(k_data: jax.Array, draw) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(k_data, draw), 1)
 
 
-def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, shape: Shape) -> DrawResults:
-    """Everything the sweep records for draw ``draw`` (a traced int): a :class:`DrawResults`.
+class LearnedDraw(NamedTuple):
+    """What one draw flies and learns, before anything is compared with the oracle."""
 
-    ``k_params, k_data`` are the sweep's :func:`sweep_keys`; ``gammas [G]``, ``Q [4, 4]``, ``R [4, 4]``
-    and the numbers are traced (a new grid of the same length does not recompile); the
-    shapes and caps come from ``shape``. The data collection is that of
-    :func:`rfjax.tracking.collect_tracking` with ``key = fold_in(data_key, draw)``.
+    params: object  # RotorcraftParams [F]
+    config: jax.Array  # [F] int, index into CONFIG_NAMES
+    system: oracle.TrackingSystem  # the augmented system of every follower [F]
+    data: object  # BellmanData [F, G, ...], or one per channel with the channel learner
+    learned: object  # LearnResult [F, G]
+
+
+def learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, *, shape: Shape) -> LearnedDraw:
+    """Draw ``draw``'s followers, their flight data and learned gains at every γ (the learning part of a draw).
+
+    The data collection is that of :func:`rfjax.tracking.collect_tracking` with
+    ``key = fold_in(data_key, draw)``.
     """
     F, G, E = shape.followers, gammas.shape[0], shape.episodes
     n = N_STATE + N_REF
@@ -121,10 +129,27 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
         learned = learn(data, R, K0, max_iters=shape.max_iters, tol=tol)
     else:
         learned = learn_blocks(data, blocks, R, K0, max_iters=shape.max_iters, tol=tol)
+    return LearnedDraw(params, cfg[0].astype(jnp.int32), system, data, learned)
+
+
+def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max, *, shape: Shape) -> DrawResults:
+    """Everything the sweep records for draw ``draw`` (a traced int): a :class:`DrawResults`.
+
+    ``k_params, k_data`` are the sweep's :func:`sweep_keys`; ``gammas [G]``, ``Q [4, 4]``, ``R [4, 4]``
+    and the numbers are traced (a new grid of the same length does not recompile); the
+    shapes and caps come from ``shape``. Learning is :func:`learn_draw`.
+    """
+    params, config, system, data, learned = learn_draw(
+        draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, shape=shape
+    )
+    A, B, C = matrices(params)
+    blocks = TRACKING_BLOCKS if shape.learner == "channels" else None
 
     # Per (follower, γ): the model-based oracle and both closed loops.
     Ab, Bb, Cb = A[:, None], B[:, None], C[:, None]
-    best = oracle.tracking_lqr(Ab, Bb, Cb, Q, R, gammas[None, :])
+    # Channel by channel (rfjax.channels; the sweep's weights are diagonal): oracle.tracking_lqr's gain to
+    # roundoff (K_s 1.4e-14, D 2.3e-13 relative on 50 followers at 4 γ) at a third of its cost.
+    best = tracking_gains(Ab, Bb, Cb, jnp.diagonal(Q), jnp.diagonal(R), gammas[None, :])
     K_f, K_s = learned.K[..., :N_STATE], learned.K[..., N_STATE:]
     learned_abscissa = oracle.closed_loop_abscissa(Ab, Bb, K_f)
     oracle_abscissa = oracle.closed_loop_abscissa(Ab, Bb, best.K_f)
@@ -135,10 +160,10 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
         return jnp.where(abscissa < 0, value, jnp.nan)
 
     return DrawResults(
-        config=cfg[0].astype(jnp.int32),
+        config=config,
         params=params.stack(),
-        # γ_c of the lateral channels, which decide it (rfjax.channels): the 12-state oracle's value
-        # (equal to 5e-15 on 50 followers) at a quarter of its cost; the sweep's weights are diagonal.
+        # γ_c of the lateral channels, which decide it (rfjax.channels, α(γ) from the Hamiltonian): the
+        # 12-state oracle's value (to 2e-12 over the default study) at about a tenth of its cost.
         gamma_critical=jnp.min(critical_discounts(params.stack(), jnp.diagonal(Q), jnp.diagonal(R), gamma_max), -1),
         gamma_bound=oracle.discount_bound(B, C, Q, R),
         learned_abscissa=learned_abscissa,
@@ -179,21 +204,24 @@ def _certificate_fields(data, learned, gammas, blocks, R) -> dict:
             K = jnp.stack([learned.blocks[k].K for k in members], 1)  # [F, channels, G, m_b, n_b]
             R_b = R[np.asarray(blocks[members[0]].inputs)[:, None], np.asarray(blocks[members[0]].inputs)]
             groups.append((block_data, K, R_b, shape[1]))
-    certificates, found = [], []
-    for group_data, K, R_g, s in groups:
+    graded = []  # per group: the certificate, its abscissa in grid order and γ_c on the grid, batch [F, ...]
+    for group_data, K, _, s in groups:
         m = K.shape[-2]
         rtol = default_rank_rtol(group_data.delta_xx.shape[-2], vech_size(s) + m * s)
-        cert = _certify(group_data, K[..., :s], jnp.eye(s), rtol, extra=(K.shape[-3],))
-        sorted_cert = jax.tree.map(lambda x: jnp.take(x, order, axis=-1), cert._replace(stats=None))
-        grid = _gamma_critical(ascending, sorted_cert.verdict, sorted_cert.abscissa)
-        refined = _refine(group_data, R_g, ascending, jnp.take(K, order, axis=-3), sorted_cert.abscissa, grid,
+        cert = _certify(group_data, K[..., :s], jnp.eye(s), rtol, extra=(K.shape[-3],))._replace(stats=None)
+        sorted_cert = jax.tree.map(lambda x: jnp.take(x, order, axis=-1), cert)
+        graded.append((cert, sorted_cert.abscissa, _gamma_critical(ascending, sorted_cert.verdict, sorted_cert.abscissa)))
+    # The follower's γ_c is its smallest channel's: no channel is refined above another's certified-unstable γ.
+    F = learned.status.shape[0]
+    needed_below = jnp.min(jnp.stack([jnp.min(grid.high.reshape(F, -1), axis=-1) for *_, grid in graded]), axis=0)
+    to_front = (lambda x: jnp.moveaxis(x, 1, 0)) if blocks is not None else (lambda x: x[None])  # [channels, F, ...]
+    certificates, found = [], []
+    for (group_data, K, R_g, s), (cert, sorted_abscissa, grid) in zip(groups, graded):
+        cap = jnp.broadcast_to(needed_below.reshape((F,) + (1,) * (grid.high.ndim - 1)), grid.high.shape)
+        refined = _refine(group_data, R_g, ascending, jnp.take(K, order, axis=-3), sorted_abscissa, grid, cap,
                           steps=REFINE_STEPS, search_steps=SEARCH_STEPS, states=s)  # fmt: skip
-        if blocks is not None:  # [F, channels, ...]: the channels of this group as one more axis
-            certificates.append(jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), cert._replace(stats=None)))
-            found.append(jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0), refined))
-        else:
-            certificates.append(jax.tree.map(lambda x: x[None], cert._replace(stats=None)))
-            found.append(jax.tree.map(lambda x: x[None], refined))
+        certificates.append(jax.tree.map(to_front, cert))
+        found.append(jax.tree.map(to_front, refined))
     cert = Certificate(*(jnp.concatenate(parts) if parts[0] is not None else None for parts in zip(*certificates)))
     found = GammaCritical(*(jnp.concatenate(parts) for parts in zip(*found)))
     verdict = jnp.where(
