@@ -66,14 +66,7 @@ def main(argv=None) -> dict:
         return A[:, None], B[:, None], C[:, None]  # [F, 1, ...] against γ [1, G]
 
     def gamma_c(margin):
-        def fn(theta):
-            found = [
-                oracle.critical_discount(A, B, C, Qc, Rc, gamma_max, margin=margin)
-                for A, B, C, Qc, Rc in channels._split_theta(theta, q, r, (channels.LATERAL,))
-            ]
-            return jnp.min(jnp.concatenate(found, -1), -1)
-
-        return per_draw(fn)
+        return per_draw(lambda theta: jnp.min(channels.critical_discounts(theta, q, r, gamma_max, margin=margin), -1))
 
     def tracking_by_channel(theta):
         return channels.tracking_gains(*follower_matrices(theta), q, r, gammas[None, :]).K

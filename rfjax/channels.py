@@ -134,15 +134,16 @@ def _lateral_abscissa(theta, gamma, q, r):
     return jnp.max(abscissae(theta, gamma, q, r, (LATERAL,)), -1)
 
 
-def critical_discounts(theta, q, r, gamma_max, groups=(LATERAL,)):
+def critical_discounts(theta, q, r, gamma_max, groups=(LATERAL,), margin="hamiltonian"):
     """γ_c of every channel of ``groups`` ``[..., 2 per group]`` by ``oracle.critical_discount``.
 
     α(γ) comes from the Hamiltonian's eigenvalues (``margin="hamiltonian"``), 2.7 times
-    cheaper than the CARE's gain (bench/sweep_draw.py) and exact here: every channel is controllable (its input
-    drives the attitude, the attitude the position) and observable from its position.
+    cheaper than the CARE's gain (``"care"``; bench/sweep_draw.py) and exact here: every
+    channel is controllable (its input drives the attitude, the attitude the position) and
+    observable from its position.
     """
     found = [
-        oracle.critical_discount(A, B, C, Q, R, gamma_max, margin="hamiltonian")
+        oracle.critical_discount(A, B, C, Q, R, gamma_max, margin=margin)
         for A, B, C, Q, R in _split_theta(theta, q, r, groups)
     ]
     return jnp.concatenate(found, -1)
@@ -151,7 +152,7 @@ def critical_discounts(theta, q, r, gamma_max, groups=(LATERAL,)):
 # Compiled once per process and shared: the functions below, the search's exact checks,
 # its Monte Carlo baseline and its vertex check all evaluate through these.
 abscissae_jit = jax.jit(abscissae, static_argnames=("groups", "per_channel"))
-critical_discounts_jit = jax.jit(critical_discounts, static_argnames="groups")
+critical_discounts_jit = jax.jit(critical_discounts, static_argnames=("groups", "margin"))
 
 
 @jax.custom_jvp
