@@ -461,18 +461,17 @@ def critical_discount(
         raise ValueError(f"margin: must be one of {MARGINS}, got {margin!r}")
     A, B, C, Q, R = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, C, Q, R))
     gamma_max = jnp.asarray(gamma_max, dtype=jnp.float64)
-    by_care = margin == "care"
 
     def one(A, B, C, Q, R, gamma_max):
         Q_bar = C.T @ Q @ C
 
-        def margin(gamma):
-            if by_care:
+        def alpha(gamma):  # the margin α(γ) = max Re λ(A + B K_f(γ)), by the chosen route
+            if margin == "care":
                 return closed_loop_abscissa(A, B, discounted_lqr(A, B, Q_bar, R, gamma)[1])
             return optimal_abscissa(A, B, Q_bar, R, gamma)
 
         grid = jnp.concatenate([jnp.zeros(1), jnp.geomspace(1e-3, 1.0, grid_points - 1) * gamma_max])
-        margins = jax.vmap(margin)(grid)
+        margins = jax.vmap(alpha)(grid)
         # NaN: no stabilising solution, a mode of A - γ/2 I with Re λ ≥ 0 that no gain moves (or
         # need move: unobserved), so no gain of the family makes A + B K Hurwitz.
         unstable = ~(margins < 0)
@@ -487,18 +486,18 @@ def critical_discount(
         def golden(_, ends):
             a, b = ends
             c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
-            left = margin(jnp.exp(c)) >= margin(jnp.exp(d))
+            left = alpha(jnp.exp(c)) >= alpha(jnp.exp(d))
             return jnp.where(left, a, c), jnp.where(left, d, b)
 
         a, b = jax.lax.fori_loop(0, jnp.where(peaked.any(), peak_steps, 0), golden,
                                  (jnp.log(grid[k - 1]), jnp.log(grid[k + 1])))  # fmt: skip
         top = jnp.exp(0.5 * (a + b))
-        bump = peaked.any() & ~(margin(top) < 0)
+        bump = peaked.any() & ~(alpha(top) < 0)
 
         def bisect(_, bracket):
             lo, hi = bracket
             mid = 0.5 * (lo + hi)
-            bad = ~(margin(mid) < 0)
+            bad = ~(alpha(mid) < 0)
             return jnp.where(bad, lo, mid), jnp.where(bad, mid, hi)
 
         lo = jnp.where(bump, grid[k - 1], grid[jnp.clip(first - 1, 0, grid_points - 1)])
