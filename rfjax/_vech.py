@@ -35,7 +35,8 @@ def off_diagonal_weights(n: int) -> np.ndarray:
 
 
 def unvech(v, n: int):
-    """Symmetric ``[..., n, n]`` from its vech ``[..., n(n+1)/2]``."""
+    """Symmetric ``[..., n, n]`` from its vech ``[..., n(n+1)/2]``, by a gather (a scatter is slower on CPU)."""
     rows, cols = vech_indices(n)
-    M = jnp.zeros(v.shape[:-1] + (n, n), v.dtype).at[..., rows, cols].set(v)
-    return M + jnp.swapaxes(M, -1, -2) - M * jnp.eye(n, dtype=v.dtype)
+    position = np.zeros((n, n), dtype=np.int32)
+    position[rows, cols] = position[cols, rows] = np.arange(rows.size)
+    return v[..., position]

@@ -37,23 +37,25 @@ import numpy as np
 from ._vech import off_diagonal_weights, unvech, vech, vech_indices, vech_size
 from .data import BellmanData
 from .learner import (
+    DEFAULT_MAX_ITERS,
+    DEFAULT_TOL,
     DIVERGENCE_LIMIT,
-    Status,
     _column_scale,
     _noise_level_factor,
     _triangular_cond,
     default_rank_rtol,
-    learn,
 )
 
-# Test discounts: γ_e = 2 (α̂ ± d), d = scale · LADDER (scale: half the largest |λ(L̂)|, the
-# closed loop's own rate); γ_e = α̂, halfway between the estimate and 0, the test that decides
-# the verdict with the widest distance from both singular points (the boundary γ_e = 2 α̂,
-# and γ_e = 0 where pairs of eigenvalues sum to 0); and γ_e = 0, the plain Lyapunov
+# Test discounts: γ_e = 2 (α̂ ± d r) over the rungs r, d the largest |λ| of the identified
+# A + B K (the closed loop's own rate); γ_e = α̂, halfway between the estimate and 0, the test
+# that decides the verdict with the widest distance from both singular points (the boundary
+# γ_e = 2 α̂, and γ_e = 0 where pairs of eigenvalues sum to 0); and γ_e = 0, the plain Lyapunov
 # certificate of stability. On random plants with measurement noise of 1e-4 (docs/certificate.md)
 # these 10 left 86 of 1,600 gains with |max Re λ| > 1e-3 undecided, against 205 with the 19
 # tests of the ladder 10^-k, k = 0..8, alone (both before the linear-range condition below).
-LADDER = 10.0 ** -np.arange(1.0, 8.0, 2.0)
+# The rungs run in stages, nearest first, the midpoint and 0 with the first (_certify_gains):
+# on the default study's data the first stage settles 86 % of the 4-state channels' gains.
+RUNG_STAGES = ((1e-7,), (1e-5,), (1e-3, 1e-1))
 # A test decides when |λ_min(P)| exceeds this many standard deviations of its error (the
 # rows' error level already at its upper 99.9 % confidence bound) plus roundoff.
 CONFIDENCE_FACTOR = 4.0
@@ -197,92 +199,107 @@ def _smallest_eigenpair(S):
     return lam, jnp.where(norm > 0, v / jnp.where(norm > 0, norm, 1.0), jnp.array([1.0, 0.0], S.dtype))
 
 
-def _certify_gain(ident: _Identified, gamma0, K, weight, dof, rtol, rank, cond) -> Certificate:
-    """One gain on one problem's identification (data recorded at discount ``gamma0``)."""
+class _ClosedLoop(NamedTuple):
+    """One gain's closed loop read off the identification: what all its Lyapunov tests share."""
+
+    L: jax.Array  # [nv, nv]  L̂ vech(P) = vech((A + B K)ᵀ P + P (A + B K)), the closed loop's Lyapunov operator
+    abscissa: jax.Array  # []  max Re λ of the identified A + B K (the estimate, before the tests sharpen it)
+    scale: jax.Array  # []  |λ|_max of the identified A + B K: the unit of the rungs
+    propagated: jax.Array  # [nv, m s + nv]  J R⁻¹ (below)
+    finite: jax.Array  # []  K and the data finite
+
+
+def _lyapunov_operator(ident: _Identified, gamma0, K):
+    """L̂_K [nv, nv]: L̂_K vech(P) = vech((A + B K)ᵀ P + P (A + B K)), from the data recorded at ``gamma0``."""
+    nv = ident.Y_I.shape[0]
+    feedback = jax.vmap(partial(_feedback_term, K), in_axes=1, out_axes=1)(ident.Y_U)
+    return ident.Y_I + feedback + gamma0 * jnp.eye(nv, dtype=K.dtype)
+
+
+def _closed_loop(ident: _Identified, gamma0, K) -> _ClosedLoop:
+    """The closed loop of gain ``K [m, s]`` on one problem's identification (data recorded at ``gamma0``)."""
     m, s = K.shape
     nv, mn = vech_size(s), m * s
-    eps = jnp.finfo(K.dtype).eps
     finite = jnp.all(jnp.isfinite(K)) & ident.finite
     K = jnp.where(finite, K, 0.0)
     eye = jnp.eye(nv, dtype=K.dtype)
-    # L̂ vech(P) = vech((A + B K)ᵀ P + P (A + B K)): the closed loop's Lyapunov operator.
-    L = ident.Y_I + jax.vmap(partial(_feedback_term, K), in_axes=1, out_axes=1)(ident.Y_U) + gamma0 * eye
+    L = _lyapunov_operator(ident, gamma0, K)
     # Its columns at P = e_i e_iᵀ hold row i of A + B K (doubled on the diagonal).
     diagonal = np.flatnonzero(vech_indices(s)[0] == vech_indices(s)[1])
     rows = unvech(L[:, diagonal].T, s)  # [i] = S_i, S_i[i, j] = (A + B K)[i, j] for j ≠ i
     A_K = jnp.diagonal(rows, axis1=0, axis2=1).T - 0.5 * jnp.diag(jnp.diagonal(L[:, diagonal][diagonal]))
     spectrum = jnp.linalg.eigvals(A_K)
-    abscissa = jnp.max(spectrum.real)
     scale = jnp.maximum(jnp.max(jnp.abs(spectrum)), jnp.finfo(K.dtype).tiny)
 
     def coefficient_error(e):  # scaled coefficient error [m s + nv] -> error of L̂ p's image [nv]
         e = e / ident.scale
         return e[mn:] + _feedback_term(K, e[:mn])
 
-    adjoint = jax.linear_transpose(coefficient_error, jnp.zeros(mn + nv, K.dtype))
-    w = vech(weight)
-    w2 = jnp.asarray(off_diagonal_weights(s), K.dtype)
-    level = _noise_level_factor(dof) / jnp.sqrt(jnp.maximum(dof, 1).astype(K.dtype))
-    L_norm = jnp.linalg.norm(L)
     # J R⁻¹: how the rows' error ε, through the identification's triangle, moves L̂ p (J: the
     # map from coefficient errors to operator errors, built from its adjoint row by row). Every
     # test uses it twice: for λ_min's spread and for P's own error.
+    adjoint = jax.linear_transpose(coefficient_error, jnp.zeros(mn + nv, K.dtype))
     J_adjoint = jax.vmap(lambda row: adjoint(row)[0])(eye)  # [nv, m s + nv]: row i is Jᵀ e_i
-    propagated = jsl.solve_triangular(ident.triangle, J_adjoint.T, trans="T", lower=False).T  # J R⁻¹
-
-    def test(gamma_e):
-        """(certified P ≻ 0, certified indefinite) for the Lyapunov equation at γ_e."""
-        shifted = L - gamma_e * eye
-        # One inverse serves both solves (P, and the sensitivity through the transpose): at
-        # these sizes a factorisation's two solves cost more than the products.
-        inverse = jnp.linalg.inv(shifted)
-        p = -inverse @ w
-        lam, vec = _smallest_eigenpair(unvech(p, s))
-        g = vech(jnp.outer(vec, vec)) * w2  # ∂λ_min / ∂vech(P)
-        sensitivity = inverse.T @ g  # (L̂ - γ_e)⁻ᵀ g
-        # δλ_min = -gᵀ(L̂ - γ_e)⁻¹ δL̂ p; δL̂ p maps the rows' error ε (white, at the level of p's
-        # residual) through the identification's triangle: δcoef = R⁻¹ ε.
-        sigma = level * jnp.linalg.norm(ident.residual_block @ (ident.delta_scale * p))
-        spread = jnp.linalg.norm(propagated.T @ sensitivity)  # ‖R⁻ᵀ Jᵀ (L̂ - γ_e)⁻ᵀ g‖
-        roundoff = nv * eps * jnp.linalg.norm(sensitivity) * (jnp.linalg.norm(shifted) + cond * L_norm) * jnp.linalg.norm(p)
-        margin = CONFIDENCE_FACTOR * sigma * spread + roundoff
-        # The margin is first order: it holds only while P's own first-order error, δp =
-        # -(L̂ - γ_e)⁻¹ J R⁻¹ ε at the same confidence, is smaller than P. Nearer to a singular
-        # point of L̂ - γ_e, L̂'s error can carry that point across γ_e and flip P's inertia beyond
-        # any first-order margin: without this condition 52 of 6,400 brackets on noisy random
-        # plants missed the truth (DESIGN §8).
-        moved = CONFIDENCE_FACTOR * sigma * jnp.linalg.norm(inverse @ propagated)
-        linear = moved < jnp.linalg.norm(p)
-        ok = jnp.isfinite(lam) & jnp.isfinite(margin) & linear
-        return ok & (lam > margin), ok & (lam < -margin)
-
-    offsets = scale * jnp.asarray(LADDER, K.dtype)
-    alphas = jnp.concatenate([abscissa + offsets, abscissa - offsets, jnp.stack([0.5 * abscissa, jnp.zeros_like(abscissa)])])
-    pd, indefinite = jax.vmap(test)(2.0 * alphas)
-    high = jnp.min(jnp.where(pd, alphas, jnp.inf))
-    low = jnp.max(jnp.where(indefinite, alphas, -jnp.inf))
-    consistent = low <= high
-
-    status = jnp.where(rank < mn + nv, CertificateStatus.RANK_DEFICIENT, CertificateStatus.CERTIFIED)
-    status = jnp.where(finite & jnp.isfinite(abscissa), status, CertificateStatus.NON_FINITE).astype(jnp.int32)
-    usable = (status == CertificateStatus.CERTIFIED) & consistent
-    low, high = jnp.where(usable, low, -jnp.inf), jnp.where(usable, high, jnp.inf)
-    verdict = verdict_of_bracket(low, high)
-    stats = CertificateStats(rank.astype(jnp.int32), jnp.asarray(mn + nv, jnp.int32), cond, consistent)
-    estimate = jnp.clip(abscissa, low, high)  # the tests are sharper than the 12 × 12 reading
-    return Certificate(
-        jnp.where(status == CertificateStatus.NON_FINITE, jnp.nan, estimate), low, high, verdict, status,
-        stats,
-    )  # fmt: skip
+    propagated = jsl.solve_triangular(ident.triangle, J_adjoint.T, trans="T", lower=False).T
+    return _ClosedLoop(L, jnp.max(spectrum.real), scale, propagated, finite)
 
 
-def _certify_problem(delta, ixx, ixu, gamma, peak, K, weight, rtol) -> Certificate:
-    """All gains ``K [k, m, s]`` on one problem's data at one discount (fields without the G axis)."""
-    m, s = K.shape[-2:]
+def _lyapunov_test(ident: _Identified, loop: _ClosedLoop, weight, level, cond, gamma_e):
+    """(certified P ≻ 0, certified indefinite) for the Lyapunov equation of ``loop`` at ``gamma_e``."""
+    s = weight.shape[0]
+    nv = vech_size(s)
+    eps = jnp.finfo(weight.dtype).eps
+    shifted = loop.L - gamma_e * jnp.eye(nv, dtype=weight.dtype)
+    # One inverse serves both solves (P, and the sensitivity through the transpose): at
+    # these sizes a factorisation's two solves cost more than the products.
+    inverse = jnp.linalg.inv(shifted)
+    p = -inverse @ vech(weight)
+    lam, vec = _smallest_eigenpair(unvech(p, s))
+    g = vech(jnp.outer(vec, vec)) * jnp.asarray(off_diagonal_weights(s), weight.dtype)  # ∂λ_min / ∂vech(P)
+    sensitivity = inverse.T @ g  # (L̂ - γ_e)⁻ᵀ g
+    # δλ_min = -gᵀ(L̂ - γ_e)⁻¹ δL̂ p; δL̂ p maps the rows' error ε (white, at the level of p's
+    # residual) through the identification's triangle: δcoef = R⁻¹ ε.
+    sigma = level * jnp.linalg.norm(ident.residual_block @ (ident.delta_scale * p))
+    spread = jnp.linalg.norm(loop.propagated.T @ sensitivity)  # ‖R⁻ᵀ Jᵀ (L̂ - γ_e)⁻ᵀ g‖
+    roundoff = (nv * eps * jnp.linalg.norm(sensitivity) * (jnp.linalg.norm(shifted) + cond * jnp.linalg.norm(loop.L))
+                * jnp.linalg.norm(p))  # fmt: skip
+    margin = CONFIDENCE_FACTOR * sigma * spread + roundoff
+    # The margin is first order: it holds only while P's own first-order error, δp =
+    # -(L̂ - γ_e)⁻¹ J R⁻¹ ε at the same confidence, is smaller than P. Nearer to a singular
+    # point of L̂ - γ_e, L̂'s error can carry that point across γ_e and flip P's inertia beyond
+    # any first-order margin: without this condition 52 of 6,400 brackets on noisy random
+    # plants missed the truth (DESIGN §8).
+    moved = CONFIDENCE_FACTOR * sigma * jnp.linalg.norm(inverse @ loop.propagated)
+    ok = jnp.isfinite(lam) & jnp.isfinite(margin) & (moved < jnp.linalg.norm(p))
+    return ok & (lam > margin), ok & (lam < -margin)
+
+
+def _untested(gamma_e):
+    """(False, False) for tests skipped at ``gamma_e``: they certify nothing."""
+    return jnp.zeros(gamma_e.shape, bool), jnp.zeros(gamma_e.shape, bool)
+
+
+def _bracket_of_tests(alphas, pd, indefinite):
+    """``(low, high)``: the largest tested α certified indefinite, the smallest certified PD (last axis: the tests)."""
+    return jnp.max(jnp.where(indefinite, alphas, -jnp.inf), -1), jnp.min(jnp.where(pd, alphas, jnp.inf), -1)
+
+
+class _Problem(NamedTuple):
+    """One problem's identification and what it says of the data: shared by every gain certified on it."""
+
+    ident: _Identified
+    gamma0: jax.Array  # []  the discount the data were recorded at
+    dof: jax.Array  # []  rows beyond the unknowns
+    rank: jax.Array  # []
+    cond: jax.Array  # []
+
+
+def _identify_problem(delta, ixx, ixu, gamma, peak, s: int, rtol) -> _Problem:
+    """The identification of one problem's data on its first ``s`` states, with its rank and condition."""
+    m = ixu.shape[-1]
     p = vech_size(s) + m * s
     ident = _identify(delta, ixx, ixu, s)
     ident = ident._replace(finite=ident.finite & jnp.isfinite(gamma) & jnp.isfinite(peak) & (peak < DIVERGENCE_LIMIT))
-    dof = delta.shape[0] - p
     estimate = _triangular_cond(ident.triangle)
 
     def by_svd():
@@ -291,9 +308,112 @@ def _certify_problem(delta, ixx, ixu, gamma, peak, K, weight, rtol) -> Certifica
 
     # The estimate is a lower bound of the condition: a margin of 10 sends every doubtful case to the SVD.
     rank, cond = jax.lax.cond(estimate < 0.1 / rtol, lambda: (jnp.asarray(p), estimate), by_svd)
+    return _Problem(ident, gamma, delta.shape[0] - p, rank, cond)
+
+
+def _certify_gains(problem: _Problem, K, weight) -> Certificate:
+    """Gains ``K [k, m, s]`` on one identified problem: a Certificate with a leading axis [k].
+
+    The tests run in stages (``RUNG_STAGES``), nearest rungs first. A later stage runs only
+    where some gain's bracket could still move: a test farther out than both ends can only
+    find them inconsistent, never narrow them. Where every gain's ends are within the next
+    stage's rung, or the problem's data are rank deficient, it is skipped, so the
+    certificate is the full ladder's unless a skipped test would have contradicted a nearer one.
+    """
+    m, s = K.shape[-2:]
+    ident, rank, cond = problem.ident, problem.rank, problem.cond
     # The gains of one problem as one batch: their tests are small, and batched they took 20 %
     # less time than one after another (the sweep's channels, 8 gains each).
-    return jax.vmap(lambda K: _certify_gain(ident, gamma, K, weight, dof, rtol, rank, cond))(K)
+    loops = jax.vmap(partial(_closed_loop, ident, problem.gamma0))(K)
+    level = _noise_level_factor(problem.dof) / jnp.sqrt(jnp.maximum(problem.dof, 1).astype(K.dtype))
+    by_test = jax.vmap(partial(_lyapunov_test, ident), in_axes=(None, None, None, None, 0))
+    tests = jax.vmap(by_test, in_axes=(0, None, None, None, 0))  # [gains, tests]
+    a, d = loops.abscissa[:, None], loops.scale[:, None]
+
+    def rungs(stage):
+        offsets = d * jnp.asarray(RUNG_STAGES[stage], K.dtype)
+        return jnp.concatenate([a + offsets, a - offsets], axis=-1)
+
+    alphas = jnp.concatenate([rungs(0), 0.5 * a, jnp.zeros_like(a)], axis=-1)
+    pd, indefinite = tests(loops, weight, level, cond, 2.0 * alphas)
+    for stage in range(1, len(RUNG_STAGES)):
+        low, high = _bracket_of_tests(alphas, pd, indefinite)
+        reach = loops.scale * RUNG_STAGES[stage][0]
+        settled = (high <= loops.abscissa + reach) & (low >= loops.abscissa - reach)
+        skip = jnp.all(settled | ~loops.finite) | (rank < m * s + vech_size(s))
+        more = rungs(stage)
+        new_pd, new_indefinite = jax.lax.cond(
+            skip, _untested, lambda gamma_e: tests(loops, weight, level, cond, gamma_e), 2.0 * more
+        )
+        alphas = jnp.concatenate([alphas, more], axis=-1)
+        pd, indefinite = jnp.concatenate([pd, new_pd], axis=-1), jnp.concatenate([indefinite, new_indefinite], axis=-1)
+    low, high = _bracket_of_tests(alphas, pd, indefinite)
+    consistent = low <= high
+
+    status = jnp.where(rank < m * s + vech_size(s), CertificateStatus.RANK_DEFICIENT, CertificateStatus.CERTIFIED)
+    status = jnp.where(loops.finite & jnp.isfinite(loops.abscissa), status, CertificateStatus.NON_FINITE)
+    status = status.astype(jnp.int32)
+    usable = (status == CertificateStatus.CERTIFIED) & consistent
+    low, high = jnp.where(usable, low, -jnp.inf), jnp.where(usable, high, jnp.inf)
+    k = K.shape[0]
+    stats = CertificateStats(jnp.full(k, rank, jnp.int32), jnp.full(k, m * s + vech_size(s), jnp.int32),
+                             jnp.full(k, cond), consistent)  # fmt: skip
+    estimate = jnp.clip(loops.abscissa, low, high)  # the tests are sharper than the identified A + B K's reading
+    return Certificate(
+        jnp.where(status == CertificateStatus.NON_FINITE, jnp.nan, estimate), low, high, verdict_of_bracket(low, high),
+        status, stats,
+    )  # fmt: skip
+
+
+def _cost_weight(ixx, cost, s: int, rtol):
+    """The recorded cost's weight on the plant's own states, from the data: Ic = vech2(Ixx)·vech(Q_X).
+
+    ``ixx [N, n(n+1)/2]`` on the whole recorded X, ``cost [N]``; returns ``(Q̄ [s, s], determined)``:
+    the leading block of the least-squares Q_X (one column-scaled Householder QR), and whether the
+    rows determine Q_X (the triangle's estimated condition below ``0.1 / rtol``; a doubtful case
+    counts as not determined).
+    """
+    N, nx = ixx.shape
+    n = int(round((math.sqrt(8 * nx + 1) - 1) / 2))
+    Z = ixx * off_diagonal_weights(n)
+    scale = _column_scale(Z)
+    Rz = jnp.linalg.qr(jnp.concatenate([Z / scale, cost[:, None]], axis=1), mode="r")
+    Rz = jnp.zeros((max(N, nx + 1), nx + 1), Z.dtype).at[: Rz.shape[0]].set(Rz)  # N < width: 0 = 0 rows
+    triangle = Rz[:nx, :nx]
+    q = jsl.solve_triangular(triangle, Rz[:nx, nx], lower=False) / scale
+    determined = (_triangular_cond(triangle) < 0.1 / rtol) & jnp.all(jnp.isfinite(q))
+    return unvech(q, n)[:s, :s], determined
+
+
+def _identified_policy_iteration(problem: _Problem, gamma, cost_weight, R, K0, *, max_iters: int, tol):
+    """Algorithm 1's policy iteration on the plant's own states, each evaluation through the identification.
+
+    Policy evaluation of K at γ solves (L̂_K - γ) vech(P) = -vech(Q̄ + Kᵀ R K), the data's own
+    Lyapunov operator (the identity of DESIGN §8: the same least squares as eq. (28) on x,
+    solved once for every gain); improvement is K = -R⁻¹ BᵀP with 2 vec(BᵀP) = Y_U vech(P).
+    ``K0 [m, s]`` must be admissible at γ. Returns ``(K, converged)``: the last change of K
+    relative to K at most ``tol`` within ``max_iters`` steps, everything finite.
+    """
+    m, s = K0.shape
+    nv = vech_size(s)
+    ident = problem.ident
+
+    def improve(K):
+        L = _lyapunov_operator(ident, problem.gamma0, K)
+        p = jnp.linalg.solve(L - gamma * jnp.eye(nv, dtype=K.dtype), -vech(cost_weight + K.T @ R @ K))
+        return -0.5 * jnp.linalg.solve(R, (ident.Y_U @ p).reshape(m, s))
+
+    def more(state):
+        i, _, change = state
+        return (i < max_iters) & (change > tol)
+
+    def step(state):
+        i, K, _ = state
+        new = improve(K)
+        return i + 1, new, jnp.linalg.norm(new - K) / jnp.maximum(jnp.linalg.norm(new), jnp.finfo(K.dtype).tiny)
+
+    _, K, change = jax.lax.while_loop(more, step, (0, K0, jnp.asarray(jnp.inf, K0.dtype)))
+    return K, (change <= tol) & jnp.all(jnp.isfinite(K))
 
 
 def _check_gain(data: BellmanData, K) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -313,7 +433,8 @@ def _check_gain(data: BellmanData, K) -> tuple[tuple[int, ...], tuple[int, ...]]
 
 
 @partial(jax.jit, static_argnames=("extra",))
-def _certify(data: BellmanData, K, weight, rtol, *, extra) -> Certificate:
+def _certify(data: BellmanData, K, weight, rtol, *, extra) -> tuple[Certificate, _Problem]:
+    """The certificates ``[..., *extra]`` and each problem's identification ``[...]`` (for the refinement)."""
     batch = data.max_abs_state.shape
     size, k = math.prod(batch), math.prod(extra)
     m, s = K.shape[-2:]
@@ -325,9 +446,15 @@ def _certify(data: BellmanData, K, weight, rtol, *, extra) -> Certificate:
         x = x.reshape((size,) + x.shape[len(batch) :])
         return jax.vmap(lambda a, i: a[i])(x, g0)
 
-    args = (pick(data.delta_xx), pick(data.int_xx), pick(data.int_xu), pick(data.gamma), data.max_abs_state.reshape(size), K)
-    out = jax.lax.map(lambda a: _certify_problem(*a, weight, rtol), args)
-    return jax.tree.map(lambda x: x.reshape(batch + extra + x.shape[2:]), out)
+    args = (pick(data.delta_xx), pick(data.int_xx), pick(data.int_xu), pick(data.gamma), data.max_abs_state.reshape(size))
+
+    def one(a):
+        problem = _identify_problem(*a[:-1], s, rtol)
+        return _certify_gains(problem, a[-1], weight), problem
+
+    cert, problems = jax.lax.map(one, args + (K,))
+    return (jax.tree.map(lambda x: x.reshape(batch + extra + x.shape[2:]), cert),
+            jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), problems))  # fmt: skip
 
 
 def certify(data: BellmanData, K, *, weight=None, rank_rtol=None) -> Certificate:
@@ -360,7 +487,7 @@ def certify(data: BellmanData, K, *, weight=None, rank_rtol=None) -> Certificate
         raise ValueError("weight: must be symmetric positive definite, so that the cost sees every mode")
     N = np.shape(data.delta_xx)[-2]
     rtol = default_rank_rtol(N, vech_size(s) + np.shape(K)[-2] * s) if rank_rtol is None else float(rank_rtol)
-    return _certify(data, jnp.asarray(K, jnp.float64), jnp.asarray(weight), rtol, extra=tuple(extra))
+    return _certify(data, jnp.asarray(K, jnp.float64), jnp.asarray(weight), rtol, extra=tuple(extra))[0]
 
 
 def rediscount(data: BellmanData, gammas) -> BellmanData:
@@ -478,7 +605,7 @@ def refine_gamma_critical(
 class _Probe(NamedTuple):
     verdict: jax.Array  # [] a Verdict code, or -1 when the learner or the certificate failed
     abscissa: jax.Array  # []
-    K: jax.Array  # [m, n] the gain learned there
+    K: jax.Array  # [m, s] the gain K_f learned there
 
 
 class _Bracket(NamedTuple):
@@ -509,39 +636,71 @@ def _interpolated(b: _Bracket):
     return jnp.log(b.lo) + t * (jnp.log(b.hi) - jnp.log(b.lo))
 
 
+def _excursion_triple(gammas, abscissa, found: GammaCritical, needed_below):
+    """The excursion search's start: three certified-stable grid points in log γ, the middle highest, and whether to search.
+
+    A search runs where no grid gain is certified unstable and an interior maximum of the
+    certified abscissa lies within ``EXCURSION_REACH`` of 0, below ``needed_below``.
+    """
+    G = gammas.shape[0]
+    if G < 3:
+        return jnp.zeros(3, jnp.int32), jnp.asarray(False)
+    interior = jnp.arange(1, G - 1)
+    peaked = ((abscissa[1:-1] >= abscissa[:-2]) & (abscissa[1:-1] >= abscissa[2:]) & (gammas[2:] <= found.low)
+              & (abscissa[1:-1] > -EXCURSION_REACH))  # fmt: skip
+    k = interior[jnp.argmax(jnp.where(peaked, abscissa[1:-1], -jnp.inf))]
+    pick = jnp.clip(k + jnp.arange(-1, 2), 0, G - 1)
+    return pick, jnp.any(peaked) & ~jnp.isfinite(found.high) & (gammas[pick[0]] < needed_below)
+
+
+def _grid_bracket(gammas, found: GammaCritical, needed_below):
+    """The grid's bracket of γ_c: the indices of its certified-stable and certified-unstable ends, and whether it is one."""
+    G = gammas.shape[0]
+    hi_index = jnp.clip(jnp.searchsorted(gammas, found.high), 0, G - 1)
+    lo_index = jnp.clip(hi_index - 1, 0, G - 1)
+    on_grid = jnp.isfinite(found.high) & (found.low > 0) & (gammas[lo_index] == found.low) & (found.low < needed_below)
+    return lo_index, hi_index, on_grid
+
+
 @partial(jax.jit, static_argnames=("steps", "search_steps", "states"))
-def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, *, steps, search_steps, states):
+def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, problems=None, *, steps, search_steps, states):
+    """:func:`refine_gamma_critical`'s work; ``problems`` (batch ``[...]``): the data's identification from
+    :func:`_certify` on the same states, or None to identify where a problem is refined."""
     batch = data.max_abs_state.shape
     size, G = math.prod(batch), gammas.shape[0]
-    flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), (data, K, abscissa, found, needed_below))
+    K = K[..., :states]  # the probes learn K_f on the plant's own states
+    args = (data, K, abscissa, found, needed_below, problems)
+    flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), args)
     weight = jnp.eye(states)
     rtol = default_rank_rtol(data.delta_xx.shape[-2], vech_size(states) + K.shape[-2] * states)
     log_grid = jnp.log(gammas)
 
-    def one(args):
-        data, K, abscissa, found, needed_below = args
+    def one(args):  # the identification and the loops only where something is refined
+        _, _, abscissa, found, needed_below, _ = args
+        wanted = _excursion_triple(gammas, abscissa, found, needed_below)[1] | _grid_bracket(gammas, found, needed_below)[2]
+        return jax.lax.cond(wanted, refined, lambda args: args[3], args)
+
+    def refined(args):
+        data, K, abscissa, found, needed_below, problem = args
         g0 = jnp.argmin(data.gamma)
         delta0, ixx0, ixu0, cost0, gamma0 = (
             x[g0] for x in (data.delta_xx, data.int_xx, data.int_xu, data.int_cost, data.gamma)
         )
 
-        def probe(log_gamma, K_start) -> _Probe:
-            gamma = jnp.exp(log_gamma)
-            shifted = BellmanData((delta0 + (gamma0 - gamma) * ixx0)[None], ixx0[None], ixu0[None], cost0[None],
-                                  gamma[None], data.max_abs_state)  # fmt: skip
-            result = jax.tree.map(lambda x: x[0], learn(shifted, R, K_start))
-            cert = jax.tree.map(lambda x: x[0], _certify_problem(delta0, ixx0, ixu0, gamma0, data.max_abs_state,
-                                                                  result.K[None, :, :states], weight, rtol))  # fmt: skip
-            good = (result.status == Status.CONVERGED) & (cert.status == CertificateStatus.CERTIFIED)
-            return _Probe(jnp.where(good, cert.verdict, -1), cert.abscissa, result.K)
+        # Every probe shares one identification of the plant's block and the cost's weight on it.
+        if problem is None:
+            problem = _identify_problem(delta0, ixx0, ixu0, gamma0, data.max_abs_state, states, rtol)
+        cost_weight, determined = _cost_weight(ixx0, cost0, states, default_rank_rtol(*ixx0.shape))
 
-        # The excursion search: a triple (x0 < x1 < x2) of certified-stable points in log γ, the middle highest.
-        interior = jnp.arange(1, G - 1)
-        peaked = ((abscissa[1:-1] >= abscissa[:-2]) & (abscissa[1:-1] >= abscissa[2:]) & (gammas[2:] <= found.low)
-                  & (abscissa[1:-1] > -EXCURSION_REACH))  # fmt: skip
-        k = interior[jnp.argmax(jnp.where(peaked, abscissa[1:-1], -jnp.inf))] if G > 2 else 0
-        pick = jnp.clip(k + jnp.arange(-1, 2), 0, G - 1)
-        searching = (G > 2) & jnp.any(peaked) & ~jnp.isfinite(found.high) & (gammas[pick[0]] < needed_below)
+        def probe(log_gamma, K_start) -> _Probe:
+            K_f, converged = _identified_policy_iteration(problem, jnp.exp(log_gamma), cost_weight, R, K_start,
+                                                          max_iters=DEFAULT_MAX_ITERS, tol=DEFAULT_TOL)  # fmt: skip
+            cert = jax.tree.map(lambda x: x[0], _certify_gains(problem, K_f[None], weight))
+            good = converged & (cert.status == CertificateStatus.CERTIFIED)
+            return _Probe(jnp.where(good, cert.verdict, -1), cert.abscissa, K_f)
+
+        pick, searching = _excursion_triple(gammas, abscissa, found, needed_below)
+        searching = searching & determined
         nan, unit, zero = jnp.asarray(jnp.nan), jnp.asarray(1.0), jnp.asarray(0)
 
         # Both searches are while loops whose condition skips the work where there is none.
@@ -576,9 +735,7 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, *,
         excursion = searching & jnp.isfinite(from_search.a_hi)  # a probe crossed 0 or came within its band
 
         # The grid's own bracket: a certified-stable point next to the first certified-unstable one.
-        hi_index = jnp.clip(jnp.searchsorted(gammas, found.high), 0, G - 1)
-        lo_index = jnp.clip(hi_index - 1, 0, G - 1)
-        on_grid = jnp.isfinite(found.high) & (found.low > 0) & (gammas[lo_index] == found.low) & (found.low < needed_below)
+        lo_index, hi_index, on_grid = _grid_bracket(gammas, found, needed_below)
         grid = _Bracket(found.low, found.high, abscissa[lo_index], abscissa[hi_index], K[lo_index], unit, unit, zero, nan)
         bracket = jax.tree.map(lambda a, b: jnp.where(excursion, a, b), from_search, grid)
 
@@ -599,7 +756,7 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, *,
                 jnp.where(p.verdict == Verdict.UNDECIDED, gamma, b.estimate),
             )  # fmt: skip
 
-        bracketed = on_grid | excursion
+        bracketed = (on_grid | excursion) & determined
 
         def more(state):  # a probe within the band of 0 ends it, and so does a narrow bracket
             b = state[1]

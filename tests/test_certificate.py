@@ -6,11 +6,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 
 from rfjax import oracle, rotorcraft
 from rfjax.certificate import (
+    RUNG_STAGES,
     CertificateStatus,
     Verdict,
+    _bracket_of_tests,
+    _closed_loop,
+    _cost_weight,
+    _identified_policy_iteration,
+    _identify_problem,
+    _lyapunov_test,
     _smallest_eigenpair,
     certify,
     gamma_critical_from_data,
@@ -18,7 +26,7 @@ from rfjax.certificate import (
     refine_gamma_critical,
 )
 from rfjax.data import DataSettings, MeasurementNoise
-from rfjax.learner import Status, learn
+from rfjax.learner import Status, _noise_level_factor, learn
 from rfjax.rollout import collect_problems
 from rfjax.sweep import sweep_keys
 from rfjax.tracking import PAPER_Q, PAPER_R, learn_tracking
@@ -118,6 +126,70 @@ def test_with_measurement_noise_the_bracket_holds_the_true_abscissa(noise):
     decided = np.asarray(cert.verdict) != Verdict.UNDECIDED
     if noise == 1e-6:  # the band is still narrow: nearly every gain away from the boundary is decided
         assert np.mean(decided[np.abs(truth) > 1e-2]) > 0.9
+
+
+def _problem(data, i: int, s: int):
+    """Problem ``i`` of ``data`` (one recorded discount) identified on its first ``s`` states."""
+    pick = [x[i, 0] for x in (data.delta_xx, data.int_xx, data.int_xu, data.gamma)]
+    return _identify_problem(*pick, data.max_abs_state[i], s, 1e-12)
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-4])
+def test_the_staged_tests_give_the_full_ladders_bracket(noise):
+    """Every rung tested for every gain, one test at a time, against the certificate's stages.
+
+    A later stage is skipped only where it cannot narrow a bracket: wherever the full ladder
+    is consistent, the certificate's ends are its ends, exactly.
+    """
+    rng = np.random.default_rng(21)
+    count, n, m = 4, 4, 2
+    A = rng.normal(size=(count, n, n)) / np.sqrt(n) + 0.3 * np.eye(n)
+    B = rng.normal(size=(count, n, m))
+    K0 = np.asarray(oracle.discounted_lqr(A, B, np.eye(n), np.eye(m), 0.0)[1])
+    eye = np.broadcast_to(np.eye(n), (count, n, n))
+    data = collect_problems(A, B, eye, eye, K0, rng.normal(size=(count, SETTINGS.episodes, n)), jnp.full((count, 1), 0.5),
+                            jax.random.PRNGKey(22), SETTINGS, noise=MeasurementNoise(noise, noise, 0.0))  # fmt: skip
+    K = K0[:, None] + rng.normal(size=(count, 12, m, n)) * np.geomspace(1e-3, 2.0, 12)[None, :, None, None]
+    cert = certify(data, K)
+    rungs = np.concatenate(RUNG_STAGES)
+    compared = staged_ran = 0
+    for i in range(count):
+        problem = _problem(data, i, n)
+        level = _noise_level_factor(problem.dof) / np.sqrt(problem.dof)
+        for j in range(K.shape[1]):
+            loop = _closed_loop(problem.ident, problem.gamma0, jnp.asarray(K[i, j]))
+            a, d = float(loop.abscissa), float(loop.scale)
+            alphas = np.concatenate([a + d * rungs, a - d * rungs, [0.5 * a, 0.0]])
+            flags = [_lyapunov_test(problem.ident, loop, jnp.eye(n), level, problem.cond, 2.0 * x) for x in alphas]
+            pd, indefinite = (np.array([bool(f[k]) for f in flags]) for k in (0, 1))
+            low, high = (float(x) for x in _bracket_of_tests(alphas, pd, indefinite))
+            first = [0, len(rungs), 2 * len(rungs), 2 * len(rungs) + 1]  # the first stage: ±1e-7, the midpoint, 0
+            low1, high1 = (float(x) for x in _bracket_of_tests(alphas[first], pd[first], indefinite[first]))
+            staged_ran += int(not (high1 <= a + d * RUNG_STAGES[1][0] and low1 >= a - d * RUNG_STAGES[1][0]))
+            if low <= high:
+                compared += 1
+                assert float(cert.low[i, j]) == low and float(cert.high[i, j]) == high, (i, j, low, high)
+    assert compared >= 40
+    if noise:
+        assert staged_ran > 0  # some gains needed a later stage
+
+
+def test_policy_iteration_through_the_identification_reaches_the_discounted_riccati_gain():
+    """The refinement's probes: Q̄ from the recorded cost, then Algorithm 1 through the identification, against scipy."""
+    A, B, K0, data = _random_problems(8)
+    for i in range(3):
+        weight, determined = _cost_weight(data.int_xx[i, 0], data.int_cost[i, 0], 4, 1e-12)
+        assert bool(determined)
+        np.testing.assert_allclose(np.asarray(weight), np.eye(4), atol=1e-8)
+        problem = _problem(data, i, 4)
+        for gamma in (0.0, 2.0):
+            K, converged = _identified_policy_iteration(problem, gamma, weight, jnp.eye(2), jnp.asarray(K0[i]),
+                                                        max_iters=30, tol=1e-12)  # fmt: skip
+            P = scipy.linalg.solve_continuous_are(A[i] - 0.5 * gamma * np.eye(4), B[i], np.eye(4), np.eye(2))
+            assert bool(converged)
+            assert np.linalg.norm(np.asarray(K) + B[i].T @ P) < 1e-6 * np.linalg.norm(B[i].T @ P)
+    # Fewer rows than the cost's 10 unknowns: not determined, and the refinement keeps the grid's answer.
+    assert not bool(_cost_weight(data.int_xx[0, 0, :8], data.int_cost[0, 0, :8], 4, 1e-12)[1])
 
 
 def test_the_smallest_eigenpair_in_closed_form_matches_lapack():

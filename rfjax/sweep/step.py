@@ -208,17 +208,19 @@ def _certificate_fields(data, learned, gammas, blocks, R) -> dict:
     for group_data, K, _, s in groups:
         m = K.shape[-2]
         rtol = default_rank_rtol(group_data.delta_xx.shape[-2], vech_size(s) + m * s)
-        cert = _certify(group_data, K[..., :s], jnp.eye(s), rtol, extra=(K.shape[-3],))._replace(stats=None)
+        cert, problems = _certify(group_data, K[..., :s], jnp.eye(s), rtol, extra=(K.shape[-3],))
+        cert = cert._replace(stats=None)
         sorted_cert = jax.tree.map(lambda x: jnp.take(x, order, axis=-1), cert)
-        graded.append((cert, sorted_cert.abscissa, _gamma_critical(ascending, sorted_cert.verdict, sorted_cert.abscissa)))
+        grid = _gamma_critical(ascending, sorted_cert.verdict, sorted_cert.abscissa)
+        graded.append((cert, problems, sorted_cert.abscissa, grid))
     # The follower's γ_c is its smallest channel's: no channel is refined above another's certified-unstable γ.
     F = learned.status.shape[0]
     needed_below = jnp.min(jnp.stack([jnp.min(grid.high.reshape(F, -1), axis=-1) for *_, grid in graded]), axis=0)
     to_front = (lambda x: jnp.moveaxis(x, 1, 0)) if blocks is not None else (lambda x: x[None])  # [channels, F, ...]
     certificates, found = [], []
-    for (group_data, K, R_g, s), (cert, sorted_abscissa, grid) in zip(groups, graded):
+    for (group_data, K, R_g, s), (cert, problems, sorted_abscissa, grid) in zip(groups, graded):
         cap = jnp.broadcast_to(needed_below.reshape((F,) + (1,) * (grid.high.ndim - 1)), grid.high.shape)
-        refined = _refine(group_data, R_g, ascending, jnp.take(K, order, axis=-3), sorted_abscissa, grid, cap,
+        refined = _refine(group_data, R_g, ascending, jnp.take(K, order, axis=-3), sorted_abscissa, grid, cap, problems,
                           steps=REFINE_STEPS, search_steps=SEARCH_STEPS, states=s)  # fmt: skip
         certificates.append(jax.tree.map(to_front, cert))
         found.append(jax.tree.map(to_front, refined))
