@@ -490,6 +490,13 @@ def certify(data: BellmanData, K, *, weight=None, rank_rtol=None) -> Certificate
     return _certify(data, jnp.asarray(K, jnp.float64), jnp.asarray(weight), rtol, extra=tuple(extra))[0]
 
 
+def _at_smallest_discount(data: BellmanData, x):
+    """``x [..., G, *rest]`` (a field of ``data``) at the data's smallest recorded discount: ``[..., 1, *rest]``."""
+    batch = data.max_abs_state.shape
+    g0 = jnp.argmin(data.gamma, axis=-1)
+    return jnp.take_along_axis(x, g0.reshape(batch + (1,) * (x.ndim - len(batch))), axis=len(batch))
+
+
 def rediscount(data: BellmanData, gammas) -> BellmanData:
     """The data of eq. (28) at other discounts, exactly, from the data recorded at the smallest one.
 
@@ -503,12 +510,7 @@ def rediscount(data: BellmanData, gammas) -> BellmanData:
     if gammas.ndim != 1:
         raise ValueError(f"gammas: must be a 1-D list of discounts, got shape {gammas.shape}")
     batch = data.max_abs_state.shape
-    g0 = jnp.argmin(data.gamma, axis=-1)
-
-    def pick(x):  # [..., G, *rest] -> [..., 1, *rest]
-        index = g0.reshape(batch + (1,) * (x.ndim - len(batch)))
-        return jnp.take_along_axis(x, index, axis=len(batch))
-
+    pick = partial(_at_smallest_discount, data)
     gamma0, ixx = pick(data.gamma), pick(data.int_xx)
     G = gammas.shape[0]
 
@@ -669,7 +671,10 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, pr
     batch = data.max_abs_state.shape
     size, G = math.prod(batch), gammas.shape[0]
     K = K[..., :states]  # the probes learn K_f on the plant's own states
-    args = (data, K, abscissa, found, needed_below, problems)
+    # The probes read only the data at the smallest recorded discount (rediscounted exactly to theirs).
+    fields = (data.delta_xx, data.int_xx, data.int_xu, data.int_cost, data.gamma)
+    recorded = tuple(_at_smallest_discount(data, x).squeeze(len(batch)) for x in fields)
+    args = (recorded + (data.max_abs_state,), K, abscissa, found, needed_below, problems)
     flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), args)
     weight = jnp.eye(states)
     rtol = default_rank_rtol(data.delta_xx.shape[-2], vech_size(states) + K.shape[-2] * states)
@@ -681,15 +686,11 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, pr
         return jax.lax.cond(wanted, refined, lambda args: args[3], args)
 
     def refined(args):
-        data, K, abscissa, found, needed_below, problem = args
-        g0 = jnp.argmin(data.gamma)
-        delta0, ixx0, ixu0, cost0, gamma0 = (
-            x[g0] for x in (data.delta_xx, data.int_xx, data.int_xu, data.int_cost, data.gamma)
-        )
+        (delta0, ixx0, ixu0, cost0, gamma0, peak), K, abscissa, found, needed_below, problem = args
 
         # Every probe shares one identification of the plant's block and the cost's weight on it.
         if problem is None:
-            problem = _identify_problem(delta0, ixx0, ixu0, gamma0, data.max_abs_state, states, rtol)
+            problem = _identify_problem(delta0, ixx0, ixu0, gamma0, peak, states, rtol)
         cost_weight, determined = _cost_weight(ixx0, cost0, states, default_rank_rtol(*ixx0.shape))
 
         def probe(log_gamma, K_start) -> _Probe:
