@@ -574,9 +574,12 @@ def refine_gamma_critical(
 
     ``data`` (batch ``[...]``) and ``K [..., G, m, n]`` (the full gains learned from them at
     each γ of ``gammas``, e.g. a tracking gain's 20 columns) and ``certificate [..., G]`` (of
-    their first ``states`` columns, the plant's own). Every probe learns the gain at a γ
-    between grid points from the same data rediscounted to it (no new flight), warm-started
-    from a certified-stable neighbour, and certifies it. Two searches use them:
+    their first ``states`` columns, the plant's own). Every probe learns K_f at a γ between
+    grid points from the same data (no new flight) and certifies it: Algorithm 1's policy
+    iteration through the identification of the plant's block (DESIGN §8), with the cost's
+    weight on those states read off the recorded cost (where the rows do not determine it,
+    the grid's answer stands), warm-started from a certified-stable neighbour. Two searches
+    use them:
 
     - where no grid gain is certified unstable but the certified abscissa has an interior
       maximum within ``EXCURSION_REACH`` of 0 (max Re λ may rise above 0 and fall back
@@ -590,8 +593,12 @@ def refine_gamma_critical(
     of 0. ``needed_below`` (``[...]``, default inf) skips problems whose γ_c cannot be below it: of
     a plant made of blocks (the rotorcraft's channels), only the block with the smallest γ_c
     counts, so every block whose grid bracket starts at or above another's certified-unstable
-    γ keeps the grid's answer. Elsewhere the grid's answer stands. Learning options are the
-    learner's defaults.
+    γ keeps the grid's answer. Elsewhere the grid's answer stands. The policy iteration
+    stops as the learner's does by default (``DEFAULT_TOL``, ``DEFAULT_MAX_ITERS``).
+
+    γ_c from data describes the learned gains: where they are far from the optimal ones
+    (measurement noise: the learner calls them ``ill-conditioned``), so is it from the
+    follower's γ_c (docs/certificate.md).
     """
     found = gamma_critical_from_data(gammas, certificate)
     batch = tuple(np.shape(data.max_abs_state))
