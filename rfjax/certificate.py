@@ -432,6 +432,13 @@ def _check_gain(data: BellmanData, K) -> tuple[tuple[int, ...], tuple[int, ...]]
     return batch, lead[len(batch) :] if lead else ()
 
 
+def _at_smallest_discount(data: BellmanData, x):
+    """``x [..., G, *rest]`` (a field of ``data``) at the data's smallest recorded discount: ``[..., 1, *rest]``."""
+    batch = data.max_abs_state.shape
+    g0 = jnp.argmin(data.gamma, axis=-1)
+    return jnp.take_along_axis(x, g0.reshape(batch + (1,) * (x.ndim - len(batch))), axis=len(batch))
+
+
 @partial(jax.jit, static_argnames=("extra",))
 def _certify(data: BellmanData, K, weight, rtol, *, extra) -> tuple[Certificate, _Problem]:
     """The certificates ``[..., *extra]`` and each problem's identification ``[...]`` (for the refinement)."""
@@ -439,12 +446,10 @@ def _certify(data: BellmanData, K, weight, rtol, *, extra) -> tuple[Certificate,
     size, k = math.prod(batch), math.prod(extra)
     m, s = K.shape[-2:]
     K = jnp.broadcast_to(K, batch + extra + (m, s)).reshape(size, k, m, s)
-    # One recorded discount serves every γ_e: the smallest (the widest weight over each interval).
-    g0 = jnp.argmin(data.gamma, axis=-1).reshape(size)
 
+    # One recorded discount serves every γ_e: the smallest (the widest weight over each interval).
     def pick(x):  # [..., G, *rest] -> [size, *rest]
-        x = x.reshape((size,) + x.shape[len(batch) :])
-        return jax.vmap(lambda a, i: a[i])(x, g0)
+        return _at_smallest_discount(data, x).reshape((size,) + x.shape[len(batch) + 1 :])
 
     args = (pick(data.delta_xx), pick(data.int_xx), pick(data.int_xu), pick(data.gamma), data.max_abs_state.reshape(size))
 
@@ -488,13 +493,6 @@ def certify(data: BellmanData, K, *, weight=None, rank_rtol=None) -> Certificate
     N = np.shape(data.delta_xx)[-2]
     rtol = default_rank_rtol(N, vech_size(s) + np.shape(K)[-2] * s) if rank_rtol is None else float(rank_rtol)
     return _certify(data, jnp.asarray(K, jnp.float64), jnp.asarray(weight), rtol, extra=tuple(extra))[0]
-
-
-def _at_smallest_discount(data: BellmanData, x):
-    """``x [..., G, *rest]`` (a field of ``data``) at the data's smallest recorded discount: ``[..., 1, *rest]``."""
-    batch = data.max_abs_state.shape
-    g0 = jnp.argmin(data.gamma, axis=-1)
-    return jnp.take_along_axis(x, g0.reshape(batch + (1,) * (x.ndim - len(batch))), axis=len(batch))
 
 
 def rediscount(data: BellmanData, gammas) -> BellmanData:
