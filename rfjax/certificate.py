@@ -321,6 +321,7 @@ def _certify_gains(problem: _Problem, K, weight) -> Certificate:
     certificate is the full ladder's unless a skipped test would have contradicted a nearer one.
     """
     m, s = K.shape[-2:]
+    unknowns = m * s + vech_size(s)
     ident, rank, cond = problem.ident, problem.rank, problem.cond
     # The gains of one problem as one batch: their tests are small, and batched they took 20 %
     # less time than one after another (the sweep's channels, 8 gains each).
@@ -340,7 +341,7 @@ def _certify_gains(problem: _Problem, K, weight) -> Certificate:
         low, high = _bracket_of_tests(alphas, pd, indefinite)
         reach = loops.scale * RUNG_STAGES[stage][0]
         settled = (high <= loops.abscissa + reach) & (low >= loops.abscissa - reach)
-        skip = jnp.all(settled | ~loops.finite) | (rank < m * s + vech_size(s))
+        skip = jnp.all(settled | ~loops.finite) | (rank < unknowns)
         more = rungs(stage)
         new_pd, new_indefinite = jax.lax.cond(
             skip, _untested, lambda gamma_e: tests(loops, weight, level, cond, gamma_e), 2.0 * more
@@ -350,13 +351,13 @@ def _certify_gains(problem: _Problem, K, weight) -> Certificate:
     low, high = _bracket_of_tests(alphas, pd, indefinite)
     consistent = low <= high
 
-    status = jnp.where(rank < m * s + vech_size(s), CertificateStatus.RANK_DEFICIENT, CertificateStatus.CERTIFIED)
+    status = jnp.where(rank < unknowns, CertificateStatus.RANK_DEFICIENT, CertificateStatus.CERTIFIED)
     status = jnp.where(loops.finite & jnp.isfinite(loops.abscissa), status, CertificateStatus.NON_FINITE)
     status = status.astype(jnp.int32)
     usable = (status == CertificateStatus.CERTIFIED) & consistent
     low, high = jnp.where(usable, low, -jnp.inf), jnp.where(usable, high, jnp.inf)
     k = K.shape[0]
-    stats = CertificateStats(jnp.full(k, rank, jnp.int32), jnp.full(k, m * s + vech_size(s), jnp.int32),
+    stats = CertificateStats(jnp.full(k, rank, jnp.int32), jnp.full(k, unknowns, jnp.int32),
                              jnp.full(k, cond), consistent)  # fmt: skip
     estimate = jnp.clip(loops.abscissa, low, high)  # the tests are sharper than the identified A + B K's reading
     return Certificate(
@@ -610,7 +611,7 @@ def refine_gamma_critical(
 
 
 class _Probe(NamedTuple):
-    verdict: jax.Array  # [] a Verdict code, or -1 when the learner or the certificate failed
+    verdict: jax.Array  # [] a Verdict code, or -1 when the policy iteration or the certificate failed
     abscissa: jax.Array  # []
     K: jax.Array  # [m, s] the gain K_f learned there
 
