@@ -635,7 +635,7 @@ def _finish(data, finite, K, P, P0, it, change, history, verdict: _Verdict, resi
 _METHODS = {"qr": _learn_qr, "svd": _learn_svd}
 
 
-@partial(jax.jit, static_argnames=("max_iters", "method", "keep_history", "batch_size"))
+@partial(jax.jit, static_argnames=("max_iters", "method", "keep_history", "batch_size", "warm_start"))
 def learn(
     data: BellmanData,
     R,
@@ -648,6 +648,7 @@ def learn(
     method: str = "qr",
     keep_history: bool = False,
     batch_size: int = 1,
+    warm_start: bool = False,
 ) -> LearnResult:
     """Algorithm 1 on collected data, for every problem and every discount factor, with its verdict.
 
@@ -678,6 +679,14 @@ def learn(
     solved alone. ``batch_size``: problems vectorised together on the "qr" method's fast
     path; it changes the speed (for the 27-unknown channel problems 32 at a time took
     0.8x the CPU time of one at a time, and 1.6x the compile time), not the answer beyond roundoff.
+
+    ``warm_start``: the discounts of a problem are learned in their order along the γ axis,
+    and each policy iteration starts from the gain learned at the previous γ where that
+    one is ``converged`` and its γ is not larger (K0 otherwise). That gain is admissible
+    there: its A + B K - γ_prev/2 I is Hurwitz, so A + B K - γ/2 I is for every γ ≥ γ_prev.
+    The fixed point is the same; on an ascending grid it is reached in fewer iterations.
+    The admissibility check of the verdict is then that of the gain the iteration starts
+    from. Needs ``data.gamma``.
     """
     if method not in _METHODS:
         raise ValueError(f"learn: method must be one of {tuple(_METHODS)}, got {method!r}")
@@ -703,13 +712,11 @@ def learn(
         data = BellmanData(dxx, ixx, ixu, ic, None, peak)
         return solve(data, R, K0, tol=tol, accuracy=accuracy, rank_rtol=rank_rtol)
 
-    fields = (data.delta_xx, data.int_xx, data.int_xu, data.int_cost)
-    args = tuple(map(per_gamma, fields)) + tuple(map(per_problem, (data.max_abs_state, R, K0, tol, accuracy, rank_rtol)))
-    if method == "svd":
-        # One (problem, γ) at a time rather than one vmapped batch: on CPU each keeps its working
-        # set in cache, which is faster (bench/README.md).
-        out = jax.lax.map(one, args)
-    else:
+    def solve_all(args):
+        if method == "svd":
+            # One (problem, γ) at a time rather than one vmapped batch: on CPU each keeps its
+            # working set in cache, which is faster (bench/README.md).
+            return jax.lax.map(one, args)
         # The fast path for all, one (problem, γ) at a time unless batch_size says otherwise:
         # on CPU each keeps its working set in cache (bench/README.md), and every LAPACK call
         # stays unbatched (batched QR inside a multi-device shard_map can hang, DESIGN §6).
@@ -717,8 +724,31 @@ def learn(
         # the verdict (lax.cond) run only where they are taken.
         fast = partial(_learn_qr_fast, max_iters=max_iters, keep_history=keep_history)
         first, sound = _map_in_batches(partial(one, solve=fast), args, batch_size)
-        out = jax.lax.map(lambda a: jax.lax.cond(a[0], lambda: a[1], lambda: one(a[2])), (sound, first, args))
-    return jax.tree.map(lambda x: x.reshape(batch + (gammas,) + x.shape[1:]), out)
+        return jax.lax.map(lambda a: jax.lax.cond(a[0], lambda: a[1], lambda: one(a[2])), (sound, first, args))
+
+    fields = (data.delta_xx, data.int_xx, data.int_xu, data.int_cost)
+    problem_args = (data.max_abs_state, R, K0, tol, accuracy, rank_rtol)
+    if not warm_start or gammas == 1:
+        out = solve_all(tuple(map(per_gamma, fields)) + tuple(map(per_problem, problem_args)))
+        return jax.tree.map(lambda x: x.reshape(batch + (gammas,) + x.shape[1:]), out)
+    if data.gamma is None:
+        raise ValueError("learn: warm_start needs data.gamma, the discount of each γ (as rfjax.rollout records it)")
+    flat = [x.reshape((size,) + x.shape[len(batch) :]) for x in problem_args]
+
+    def along_gamma(x):  # [..., G, *s] -> [G, size, *s]
+        return jnp.moveaxis(x.reshape((size, gammas) + x.shape[len(batch) + 1 :]), 1, 0)
+
+    def next_gamma(previous, at):
+        K_prev, converged_prev, gamma_prev = previous
+        gamma, *fields_at = at
+        start = jnp.where((converged_prev & (gamma_prev <= gamma))[:, None, None], K_prev, flat[2])
+        out = solve_all(tuple(fields_at) + (flat[0], flat[1], start) + tuple(flat[3:]))
+        return (out.K, out.status == Status.CONVERGED, gamma), out
+
+    gamma = along_gamma(jnp.broadcast_to(data.gamma, batch + (gammas,)))
+    previous = (flat[2], jnp.zeros(size, bool), gamma[0])
+    out = jax.lax.scan(next_gamma, previous, (gamma,) + tuple(map(along_gamma, fields)))[1]  # [G, size, ...]
+    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1).reshape(batch + (gammas,) + x.shape[2:]), out)
 
 
 def _map_in_batches(f, args, batch_size: int):

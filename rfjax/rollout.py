@@ -15,7 +15,10 @@ How, for speed: with u = K0 X + ν the RK4 step is linear in X and in ν at the 
 stage times, so it is applied as fixed matrices (:func:`_rk4_maps`, the RK4 formulas
 applied to unit vectors, so the same integrator to roundoff). Only X_{k+1} = Φ X_k + Γ w_k
 runs step by step, for all episodes of a problem at once; the stage states and inputs of
-a whole interval, and their weighted sums, are then a few matrix products.
+the whole flight, and their weighted sums, are then a few matrix products. A plant whose
+model does not couple its blocks (the rotorcraft's four channels) is flown block by
+block (``decoupled``): each block's steps by the convolution sum with the powers of its
+own small Φ, so that no step runs in sequence but the intervals' boundaries.
 
 Exploration: either the built-in sum of sinusoids (:class:`rfjax.data.Sinusoids`: each
 input channel gets ν_j(t) = a_j Σ_k sin(ω_jk t + φ_jk), its tones drawn per episode from
@@ -134,53 +137,195 @@ def _signal_samples(signal, T, h, steps: int, intervals: int, episodes: int, dty
     return jnp.broadcast_to(values[:, None], (intervals, episodes) + values.shape[1:])
 
 
-def _measured(x, std, key):
-    """x plus white noise of standard deviation ``std`` (per channel, last axis)."""
-    return x + jnp.asarray(std, x.dtype) * jax.random.normal(key, x.shape, x.dtype)
-
-
 def _accumulated(weights, stages, inputs, errors, Q):
-    """The interval integrals of eq. (28) from the stage samples ``[E, 4 steps, ·]``: Ixx, Ixu, Ic, each ``[G, E, ...]``."""
-    cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [E, 4 steps]
-    weighted = weights[:, None, :, None] * stages[None]  # [G, E, 4 steps, n]
-    int_xx = vech(jnp.einsum("geki,ekj->geij", weighted, stages))
-    int_xu = jnp.einsum("geki,eka->geia", weighted, inputs)
-    return int_xx, int_xu, weights @ cost.T
+    """The interval integrals of eq. (28) from the stage samples ``[I, E, 4 steps, ·]``: Ixx, Ixu, Ic ``[G, I, E, ...]``."""
+    cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [I, E, 4 steps]
+    weighted = weights[:, None, None, :, None] * stages[None]  # [G, I, E, 4 steps, n]
+    int_xx = vech(jnp.einsum("giekx,iekz->giexz", weighted, stages))
+    int_xu = jnp.einsum("giekx,ieka->giexa", weighted, inputs)
+    return int_xx, int_xu, jnp.einsum("gk,iek->gie", weights, cost)
 
 
-def _by_block(blocks, stages, inputs, errors, Q):
-    """Each block's own signals and cost weight, ``[(stages, inputs, errors, Q_b), ...]``; without blocks, the whole."""
-    if blocks is None:
-        return [(stages, inputs, errors, Q)]
-    return [
-        (
-            stages[..., np.asarray(b.states)],
-            inputs[..., np.asarray(b.inputs)],
-            errors[..., np.asarray(b.outputs)],
-            Q[np.ix_(b.outputs, b.outputs)],
+class _Signals(NamedTuple):
+    """What is measured of one block (or the whole plant) in a flight of I intervals and E episodes."""
+
+    X_start: jax.Array  # [I, E, n]  the state at each interval's start
+    X_end: jax.Array  # [I, E, n]  and at its end
+    stages: jax.Array  # [I, E, 4 steps, n]  the RK4 stage states, step-major
+    inputs: jax.Array  # [I, E, 4 steps, m]  the inputs at those stages
+    errors: jax.Array  # [I, E, 4 steps, p]  the output errors at those stages
+
+
+def _steps(A, B, K0, X0, w, dt):
+    """The state at every RK4 step of the flight, ``[I, E, steps, n]``, and at its end ``[E, n]``.
+
+    ``X0 [E, n]``, ``w [I, E, steps, 3m]`` (the exploration at each step's three stage
+    times). The recurrence X_{k+1} = Φ X_k + Γ w_k is the only sequential part of a
+    collection; it runs for all episodes at once.
+    """
+    n = A.shape[-1]
+    step_map = _rk4_maps(A, B, K0, dt)[0]
+    Phi_t, Gam_t = step_map[:, :n].T, step_map[:, n:].T
+    forcing = jnp.swapaxes(w @ Gam_t, 1, 2)  # [I, steps, E, n]
+
+    def one_interval(X, forcing_i):
+        def step(X, g):
+            return X @ Phi_t + g, X
+
+        return jax.lax.scan(step, X, forcing_i)
+
+    X_last, Xk = jax.lax.scan(one_interval, X0, forcing)  # Xk [I, steps, E, n]
+    return jnp.swapaxes(Xk, 1, 2), X_last
+
+
+def _steps_by_convolution(A, B, K0, X0, w, dt):
+    """:func:`_steps` by the convolution sum, for a small plant: X_{i,k} = Φ^k X_i + Σ_{j<k} Φ^{k-1-j} Γ w_{i,j}.
+
+    Within an interval every step state is a linear image of the interval's first state
+    and its exploration samples, so all of them are two matrix products with the powers
+    of Φ (a block-Toeplitz matrix of S·3m by S·n); only the interval boundaries run in
+    sequence. The same states to roundoff. Its cost grows with (S n)², so it pays only
+    for a plant of a few states (a decoupled block), where the steps' sequential loop is
+    what the collection's time went into.
+    """
+    n = A.shape[-1]
+    intervals, E, steps, width = w.shape
+    step_map = _rk4_maps(A, B, K0, dt)[0]
+    Phi, Gam = step_map[:, :n], step_map[:, n:]
+
+    def power(P, _):
+        return Phi @ P, P
+
+    P_last, powers = jax.lax.scan(power, jnp.eye(n, dtype=A.dtype), None, length=steps)  # Φ^0 .. Φ^{S-1}; Φ^S
+    from_start = jnp.swapaxes(powers, -1, -2)  # [S, n, n]: X_i -> X_{i,k}
+    forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [S, 3m, n]: Φ^d Γ, transposed
+    lag = np.arange(steps)[None, :] - 1 - np.arange(steps)[:, None]  # [j, k] -> k - 1 - j
+    toeplitz = jnp.where((lag >= 0)[:, :, None, None], forced[np.maximum(lag, 0)], 0.0)  # [S_j, S_k, 3m, n]
+    toeplitz = jnp.swapaxes(toeplitz, 1, 2).reshape(steps * width, steps * n)
+    to_end = forced[::-1].reshape(steps * width, n)  # w_{i,j} -> X_{i+1}: Φ^{S-1-j} Γ
+    W = w.reshape(intervals, E, steps * width)
+
+    def boundary(X, F):
+        return X @ P_last.T + F, X
+
+    X_last, X_start = jax.lax.scan(boundary, X0, W @ to_end)  # [I, E, n]
+    Xk = jnp.einsum("iex,kxy->ieky", X_start, from_start) + (W @ toeplitz).reshape(intervals, E, steps, n)
+    return Xk, X_last
+
+
+def _measured_signals(A, B, C, K0, Xk, X_last, w, dt):
+    """:class:`_Signals` from the step states ``Xk [I, E, steps, n]``: the stage states and inputs
+    of every step follow from (X_k, w_k) by one matrix product (the maps of :func:`_rk4_maps`)."""
+    n, m = B.shape
+    intervals, E, steps = Xk.shape[:3]
+    stage_map = _rk4_maps(A, B, K0, dt)[1]
+    Sx_t, Sw_t = stage_map[: 4 * n, :n].T, stage_map[: 4 * n, n:].T  # z -> stage states
+    Ux_t, Uw_t = stage_map[4 * n :, :n].T, stage_map[4 * n :, n:].T  # z -> stage inputs
+    X_start = Xk[:, :, 0]
+    stages = (Xk @ Sx_t + w @ Sw_t).reshape(intervals, E, 4 * steps, n)
+    inputs = (Xk @ Ux_t + w @ Uw_t).reshape(intervals, E, 4 * steps, m)
+    return _Signals(X_start, jnp.concatenate([X_start[1:], X_last[None]]), stages, inputs, stages @ C.T)
+
+
+def _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled):
+    """Each block's :class:`_Signals` (without blocks, the whole plant's), and the largest |X| of the flight.
+
+    The whole plant is flown. Each block's signals are read off the whole flight's, or with
+    ``decoupled`` (A, B, C and K0 known not to couple the blocks) computed from the block's
+    own part of the model: the plant is reordered block by block, so that a block's states
+    are one contiguous slice, and each block's stages come from its own small RK4 maps.
+    The same signals to roundoff, without the products with the model's zeros across blocks.
+    """
+    n, m = B.shape
+    if not decoupled:
+        Xk, X_last = _steps(A, B, K0, X0, w, dt)
+        whole = _measured_signals(A, B, C, K0, Xk, X_last, w, dt)
+        peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
+        if blocks is None:
+            return [whole], peak
+        return [
+            _Signals(
+                *(x[..., np.asarray(b.states)] for x in whole[:3]),
+                whole.inputs[..., np.asarray(b.inputs)],
+                whole.errors[..., np.asarray(b.outputs)],
+            )
+            for b in blocks
+        ], peak
+
+    def one_block(A_b, B_b, C_b, K0_b, X0_b, w_b):
+        Xk, X_last = _steps_by_convolution(A_b, B_b, K0_b, X0_b, w_b, dt)
+        peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
+        return _measured_signals(A_b, B_b, C_b, K0_b, Xk, X_last, w_b, dt), peak
+
+    signals, peak = [None] * len(blocks), 0.0
+    shapes = [(len(b.states), len(b.inputs), len(b.outputs)) for b in blocks]
+    for shape in dict.fromkeys(shapes):  # blocks of one shape: one vectorised simulation
+        members = [k for k, sh in enumerate(shapes) if sh == shape]
+        s = np.array([blocks[k].states for k in members])
+        u = np.array([blocks[k].inputs for k in members])
+        o = np.array([blocks[k].outputs for k in members])
+        w_cols = np.concatenate([u, m + u, 2 * m + u], axis=1)
+        group, group_peak = jax.vmap(one_block)(
+            A[s[:, :, None], s[:, None, :]], B[s[:, :, None], u[:, None, :]], C[o[:, :, None], s[:, None, :]],
+            K0[u[:, :, None], s[:, None, :]], jnp.moveaxis(X0[:, s], 1, 0), jnp.moveaxis(w[..., w_cols], -2, 0),
+        )  # fmt: skip
+        for j, k in enumerate(members):
+            signals[k] = jax.tree.map(lambda x, j=j: x[j], group)
+        peak = jnp.maximum(peak, jnp.max(group_peak))
+    return signals, peak
+
+
+def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
+    """The measured signals with white noise (std ``noise.state [n]``, ``.input [m]``, ``.error [p]``).
+
+    One draw for the whole plant, from ``key``: the boundary states from ``key`` itself, interval
+    i's stage samples from ``fold_in(key, i + 1)``; each block takes its own columns, so the
+    noise is the same however the flight is split.
+    """
+    intervals, E, samples = signals[0].stages.shape[:3]
+    dtype = signals[0].stages.dtype
+    boundary = jax.random.normal(key, (intervals + 1, E, n), dtype)
+    k_x, k_u, k_e = jnp.moveaxis(
+        jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i + 1), 3))(jnp.arange(intervals)), 1, 0
+    )  # fmt: skip
+
+    def draw(keys, width):
+        return jax.vmap(lambda k: jax.random.normal(k, (E, samples, width), dtype))(keys)
+
+    z_x, z_u, z_e = draw(k_x, n), draw(k_u, m), draw(k_e, p)
+    columns = [(slice(None),) * 3] if blocks is None else [tuple(np.asarray(f) for f in b) for b in blocks]
+    out = []
+    for signal, (s, u, o) in zip(signals, columns):
+        std_x = noise.state[s]
+        X_start = signal.X_start + std_x * boundary[:-1][..., s]
+        X_end = signal.X_end + std_x * boundary[1:][..., s]
+        stages = (signal.stages + std_x * z_x[..., s]).at[:, :, 0].set(X_start)  # the interval's first sample
+        out.append(
+            _Signals(
+                X_start,
+                X_end,
+                stages,
+                signal.inputs + noise.input[u] * z_u[..., u],
+                signal.errors + noise.error[o] * z_e[..., o],
+            )  # fmt: skip
         )
-        for b in blocks
-    ]
+    return out
 
 
-def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: int, intervals: int, exploration, blocks):
+def _episodes(
+    A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: int, intervals: int, exploration, blocks, decoupled
+):
     """All E episodes of one problem (``X0 [E, n]``, ``keys [E]``); fields ``[G, E*intervals, ...]``.
 
-    Per interval, the RK4 recurrence X_{k+1} = Φ X_k + Γ w_k (w_k: the exploration at the
-    step's three stage times) is the only sequential part; the stage states and inputs of
-    all steps and episodes follow from (X_k, w_k) by one matrix product, and the weighted
-    sums of the accumulators by batched products over the stages. With ``blocks`` (a
-    tuple of :class:`~rfjax.data.Block`), the whole plant is simulated and each block's
+    The flight (:func:`_block_signals`), then the accumulators of the whole flight by
+    batched products over the stages: a few large operations, not a few dozen small ones
+    per interval. With ``blocks`` (a tuple of :class:`~rfjax.data.Block`), each block's
     data are recorded from its own signals: a tuple of BellmanData, one per block.
     """
     n, m = B.shape
     E = X0.shape[0]
     weights = _stage_weights(gamma, dt, steps)  # [G, 4 steps]
     T = steps * dt
-    step_map, stage_map = _rk4_maps(A, B, K0, dt)
-    Phi_t, Gam_t = step_map[:, :n].T, step_map[:, n:].T
-    Sx_t, Sw_t = stage_map[: 4 * n, :n].T, stage_map[: 4 * n, n:].T  # z -> stage states
-    Ux_t, Uw_t = stage_map[4 * n :, :n].T, stage_map[4 * n :, n:].T  # z -> stage inputs
     if isinstance(exploration, Sinusoids):
         spec = exploration
         nu = jax.vmap(lambda k: sinusoids(k, m, noise_scale, spec.tones, A.dtype, spec))(keys)  # fields [E, m, F]
@@ -188,65 +333,32 @@ def _episodes(A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: in
     else:
         samples = _signal_samples(exploration, T, dt, steps, intervals, E, A.dtype)
     w = jnp.concatenate([samples[:, :, 0:-1:2], samples[:, :, 1::2], samples[:, :, 2::2]], axis=-1)  # [I, E, steps, 3m]
-    forcing = jnp.swapaxes(w @ Gam_t, 1, 2)  # [I, steps, E, n]
-    # Measurement noise: a key of its own, folded apart from the exploration's; each draw covers every episode.
-    noise_key = jax.random.fold_in(keys[0], 1 << 20)
+    signals, peak = _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled)
     if noise is not None:
-        boundary_noise = _measured(jnp.zeros((intervals + 1, E, n), A.dtype), noise.state, noise_key)
-
-    def one_interval(X, interval):
-        w_i, forcing_i, index = interval
-
-        def step(X, g):
-            return X @ Phi_t + g, X
-
-        X_end, Xk = jax.lax.scan(step, X, forcing_i)
-        Xk = jnp.swapaxes(Xk, 0, 1)  # [E, steps, n]
-        stages = (Xk @ Sx_t + w_i @ Sw_t).reshape(E, 4 * steps, n)  # step-major, then stage
-        inputs = (Xk @ Ux_t + w_i @ Uw_t).reshape(E, 4 * steps, m)
-        errors = stages @ C.T
-        peak = jnp.max(jnp.abs(stages))
-        X_start, X_stop = X, X_end
-        if noise is not None:
-            X_start, X_stop = X + boundary_noise[index], X_end + boundary_noise[index + 1]
-            k_x, k_u, k_e = jax.random.split(jax.random.fold_in(noise_key, index + 1), 3)
-            stages = _measured(stages, noise.state, k_x).at[:, 0].set(X_start)  # the interval's first sample
-            inputs = _measured(inputs, noise.input, k_u)
-            errors = _measured(errors, noise.error, k_e)
-        integrals = [_accumulated(weights, *signals) for signals in _by_block(blocks, stages, inputs, errors, Q)]
-        return X_end, (X_start, X_stop, integrals, peak)
-
-    scanned = (w, forcing, jnp.arange(intervals))
-    _, (X_start, X_end, integrals, peak) = jax.lax.scan(one_interval, X0, scanned)
+        # A key of its own, folded apart from the exploration's.
+        signals = _with_noise(signals, blocks, noise, jax.random.fold_in(keys[0], 1 << 20), n, m, C.shape[0])
     discount = jnp.exp(-gamma * T)[:, None, None, None]
 
     def rows(x):  # [G, I, E, ...] -> [G, E*I, ...], episode-major
         x = jnp.swapaxes(x, 1, 2)
         return x.reshape(x.shape[:1] + (-1,) + x.shape[3:])
 
-    gamma_first = partial(jnp.moveaxis, source=1, destination=0)  # scan stacks intervals first
-    states = [slice(None)] if blocks is None else [np.asarray(b.states) for b in blocks]
-    data = tuple(
-        BellmanData(
-            rows(discount * vech_outer(X_end[..., s])[None] - vech_outer(X_start[..., s])[None]),  # δ [G, I, E, nv]
-            rows(gamma_first(int_xx)),
-            rows(gamma_first(int_xu)),
-            rows(gamma_first(int_cost)),
-            gamma,
-            jnp.max(peak),
-        )  # fmt: skip
-        for s, (int_xx, int_xu, int_cost) in zip(states, integrals)
-    )
-    return data[0] if blocks is None else data
+    weights_of_block = [Q] if blocks is None else [Q[np.ix_(b.outputs, b.outputs)] for b in blocks]
+    data = []
+    for signal, Q_b in zip(signals, weights_of_block):
+        int_xx, int_xu, int_cost = _accumulated(weights, signal.stages, signal.inputs, signal.errors, Q_b)
+        delta = discount * vech_outer(signal.X_end)[None] - vech_outer(signal.X_start)[None]  # [G, I, E, nv]
+        data.append(BellmanData(rows(delta), rows(int_xx), rows(int_xu), rows(int_cost), gamma, peak))
+    return data[0] if blocks is None else tuple(data)
 
 
-_STATIC = ("steps_per_interval", "intervals", "exploration", "blocks")
+_STATIC = ("steps_per_interval", "intervals", "exploration", "blocks", "decoupled")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
 def collect(
     A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN,
-    blocks=None
+    blocks=None, decoupled=False
 ) -> BellmanData:  # fmt: skip
     """Simulate Ẋ = A X + B u, u = K0 X + ν(t), from each initial state; record eq. (28)'s data.
 
@@ -261,17 +373,24 @@ def collect(
     ``e * intervals + i``. ``blocks`` (a tuple of :class:`~rfjax.data.Block`, static): the
     whole plant is simulated and each block's data recorded from its own states, inputs and
     errors (its cost weighted by its part of Q); returns one BellmanData per block.
+    ``decoupled`` (static, with ``blocks``): the caller knows that A, B and K0 do not couple
+    the blocks (their entries across blocks are zero), and each block is simulated as its
+    own plant; the same data to roundoff, cheaper. With a plant that does couple them
+    the data would not be its flight: leave it False unless the model says so.
     """
+    if decoupled and blocks is None:
+        raise ValueError("decoupled: simulating blocks apart needs blocks")
     keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(X0.shape[0]))
     return _episodes(
-        A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps_per_interval, intervals, exploration, blocks
-    )
+        A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps_per_interval, intervals, exploration, blocks,
+        decoupled,
+    )  # fmt: skip
 
 
 @partial(jax.jit, static_argnames=_STATIC)
 def collect_batch(
     A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN,
-    blocks=None
+    blocks=None, decoupled=False
 ) -> BellmanData:  # fmt: skip
     """:func:`collect` for a batch of problems stacked on a leading axis of every argument.
 
@@ -280,7 +399,7 @@ def collect_batch(
     """
     one = partial(
         collect.__wrapped__, steps_per_interval=steps_per_interval, intervals=intervals, exploration=exploration,
-        blocks=blocks,
+        blocks=blocks, decoupled=decoupled,
     )  # fmt: skip
     # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
     # CPU each keeps its working set in cache, which is faster (bench/README.md); for the
@@ -289,15 +408,16 @@ def collect_batch(
 
 
 def collect_problems(
-    A, B, C, Q, K0, X0, gamma, key, settings: DataSettings, *, exploration=BUILT_IN, noise=None, blocks=None
-) -> BellmanData:
+    A, B, C, Q, K0, X0, gamma, key, settings: DataSettings, *, exploration=BUILT_IN, noise=None, blocks=None,
+    decoupled=False
+) -> BellmanData:  # fmt: skip
     """Collect ``[size]`` problems with the data settings ``settings``; problem i explores with ``fold_in(key, i)``.
 
     Every argument has the leading axis ``[size]`` (``gamma [size, G]``, ``X0 [size, E, n]``)
     except ``settings``; ``noise`` is a :class:`~rfjax.data.MeasurementNoise` whose fields
     broadcast against ``[size, channels]``, or ``None``. The seeding is the one contract
     that makes a problem's data independent of the batch it is computed in. ``blocks``
-    as for :func:`collect`.
+    and ``decoupled`` as for :func:`collect`.
     """
     size = X0.shape[0]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(size))
@@ -308,5 +428,5 @@ def collect_problems(
     return collect_batch(
         A, B, C, Q, K0, X0, gamma, keys, jnp.full(size, settings.dt, A.dtype), noise_scale, noise,
         steps_per_interval=settings.steps_per_interval, intervals=settings.intervals, exploration=exploration,
-        blocks=blocks,
+        blocks=blocks, decoupled=decoupled,
     )  # fmt: skip

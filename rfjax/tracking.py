@@ -161,8 +161,8 @@ def _simulate(params, Q, K0, initial_states, gammas, key, noise, *, settings, ex
     data = collect_problems(
         flat(system.A, (n, n)), flat(system.B, (n, N_INPUT)), flat(system.C, (4, n)), flat(Q, (4, 4)),
         flat(K0, (N_INPUT, n)), flat(X0, (settings.episodes, n)), jnp.broadcast_to(gammas, (size, gammas.size)),
-        k_noise, settings, exploration=exploration, noise=noise, blocks=blocks,
-    )  # fmt: skip
+        k_noise, settings, exploration=exploration, noise=noise, blocks=blocks, decoupled=blocks is not None,
+    )  # fmt: skip  # the model (eqs. 1-5 and the leader by axis) does not couple the channels
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), data)
 
 

@@ -11,6 +11,7 @@ from rfjax import oracle, rotorcraft
 from rfjax.blocks import check_partition
 from rfjax.data import Block
 from rfjax.learner import Status
+from rfjax.rollout import collect_problems
 from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_BLOCKS
 
 
@@ -115,6 +116,61 @@ def test_one_flight_determines_every_channel_when_the_leader_moves_on_every_axis
     assert np.all(psi.identifiable[:, 0, 0, :2]) and not np.any(psi.identifiable[:, 0, 0, 2:])  # [ψ, ψ̇ | ς_ψ, ς_ψ̇]
     assert np.all(still.status[:, 0] == Status.RANK_DEFICIENT)
     assert all(np.all(part.status[:, 0] == Status.CONVERGED) for part in still.blocks[:3])
+
+
+def test_blocks_flown_apart_record_the_data_of_the_whole_flight():
+    # A plant known not to couple its blocks is flown block by block (decoupled): each block's
+    # steps by the convolution sum with the powers of its own Φ. Its data must be the whole
+    # plant's flight, recorded block by block, to roundoff: blocks out of order, of three
+    # sizes, one with two inputs, one unstable, a block-structured K0, with and without noise.
+    rng = np.random.default_rng(7)
+    A, B, blocks = _permuted(*_block_plant(rng, (3, 2, 3, 2), (1, 1, 2, 1)), rng)
+    s = np.asarray(blocks[0].states)
+    A[np.ix_(s, s)] += 0.8 * np.eye(len(s))  # open-loop unstable block
+    n, m = B.shape
+    blocks = check_partition(blocks, n, m)
+    K0 = np.zeros((m, n))
+    for block in blocks:
+        K0[np.ix_(block.inputs, block.states)] = 0.2 * rng.normal(size=(len(block.inputs), len(block.states)))
+    count, settings = 2, rfjax.lqr.data_settings(n, m, 3.0, intervals=12, episodes=2)
+    X0 = rng.normal(size=(count, settings.episodes, n))
+    Q = np.diag(rng.uniform(0.5, 2.0, n))
+    args = [np.broadcast_to(x, (count,) + x.shape) for x in (A, B, np.eye(n), Q, K0)] + [X0, np.full((count, 2), (0.3, 2.0))]
+    noise = rfjax.MeasurementNoise(1e-3, 2e-3, 3e-3)
+    for noisy in (None, noise):
+        whole, apart = (
+            collect_problems(*args, jax.random.PRNGKey(3), settings, blocks=blocks, noise=noisy, decoupled=decoupled)
+            for decoupled in (False, True)
+        )  # fmt: skip
+        for ours, theirs in zip(apart, whole):
+            for field in ("delta_xx", "int_xx", "int_xu", "int_cost"):
+                x, y = np.asarray(getattr(ours, field)), np.asarray(getattr(theirs, field))
+                assert np.max(np.abs(x - y)) < 1e-12 * np.max(np.abs(y)), (noisy, field)
+            np.testing.assert_allclose(ours.max_abs_state, theirs.max_abs_state, rtol=1e-12)
+    with pytest.raises(ValueError, match="decoupled: simulating blocks apart needs blocks"):
+        collect_problems(*args, jax.random.PRNGKey(3), settings, decoupled=True)
+
+
+def test_warm_start_along_the_grid_reaches_the_same_gains_in_fewer_iterations():
+    rng = np.random.default_rng(9)
+    A, B, blocks = _block_plant(rng, (3, 2), (1, 1))
+    n, m = B.shape
+    gammas = np.array([0.2, 0.4, 0.8, 1.6, 3.2])
+    settings = rfjax.lqr.data_settings(n, m, 3.0, intervals=60, episodes=2)
+    count, Q, R = 3, np.eye(n), np.eye(m)
+    X0 = rng.normal(size=(count, settings.episodes, n))
+    args = [np.broadcast_to(x, (count,) + x.shape) for x in (A, B, np.eye(n), Q, np.zeros((m, n)))]
+    data = collect_problems(*args, X0, np.broadcast_to(gammas, (count, 5)), jax.random.PRNGKey(4), settings)
+    cold, warm = (rfjax.learn(data, R, np.zeros((m, n)), warm_start=w) for w in (False, True))
+    K = rfjax.discounted_lqr(A, B, Q, R, gammas)[1]
+    assert np.all(cold.status == Status.CONVERGED) and np.all(warm.status == Status.CONVERGED)
+    assert np.max(oracle.gain_error(warm.K, K)) < 1e-6 and np.max(oracle.gain_error(warm.K, cold.K)) < 1e-9
+    np.testing.assert_array_equal(warm.stats.iterations[:, 0], cold.stats.iterations[:, 0])  # both start from K0
+    assert np.mean(warm.stats.iterations[:, 1:]) < np.mean(cold.stats.iterations[:, 1:])
+    # A gain is carried only upwards in γ: on the reversed grid every γ starts from K0.
+    fields = ("delta_xx", "int_xx", "int_xu", "int_cost", "gamma")
+    down = rfjax.learn(data._replace(**{f: getattr(data, f)[:, ::-1] for f in fields}), R, np.zeros((m, n)), warm_start=True)
+    np.testing.assert_array_equal(down.stats.iterations[:, ::-1], cold.stats.iterations)
 
 
 def test_tracking_channels_are_the_rotorcraft_axes():

@@ -124,7 +124,8 @@ def learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, *, sh
     data = collect_problems(
         system.A, system.B, system.C, jnp.broadcast_to(Q, (F, 4, 4)), jnp.broadcast_to(K0, (F, N_INPUT, n)),
         random_initial_states(k_x0, (F,), E), jnp.broadcast_to(gammas, (F, G)), k_noise, settings, blocks=blocks,
-    )  # fmt: skip
+        decoupled=blocks is not None,
+    )  # fmt: skip  # the model does not couple the channels: each is flown as its own plant
     if blocks is None:
         learned = learn(data, R, K0, max_iters=shape.max_iters, tol=tol)
     else:
