@@ -108,5 +108,17 @@ def problem_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, it
     return {"collection": float(collection), "learning": float(learning), "total": float(collection + learning)}
 
 
+def decoupled_collection_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, gammas: int = 1) -> float:
+    """FLOPs of one block's data flown apart (rollout's ``decoupled``), by the leading terms, per row (interval).
+
+    The boundary recurrence and the forcing of the interval's end 2n² + 6Smn, the step states
+    by the convolution sum 2Sn² + 6S²mn, the stage states, inputs and errors
+    8S(n+m)(n+3m) + 8Spn, and per γ the accumulators 4S(2n² + 2nm + 2pn + n) (S steps).
+    """
+    S = steps_per_interval
+    per_row = 2 * n * n + 6 * S * m * n + 2 * S * n * n + 6 * S * S * m * n + 8 * S * (n + m) * (n + 3 * m) + 8 * S * p * n
+    return float(rows * (per_row + gammas * 4 * S * (2 * n * n + 2 * n * m + 2 * p * n + n)))
+
+
 def print_json(result: dict) -> None:
     print(json.dumps(result, indent=2, default=float))

@@ -41,9 +41,10 @@ import numpy as np  # noqa: E402
 import reference  # noqa: E402
 import scipy.linalg as sl  # noqa: E402
 
-from rfjax import blocks, learner, oracle, rollout, rotorcraft  # noqa: E402
+from rfjax import blocks, channels, learner, oracle, rollout, rotorcraft  # noqa: E402
 from rfjax.formation import N_REF  # noqa: E402
 from rfjax.tracking import (  # noqa: E402
+    CHANNEL_SETTINGS,
     PAPER_Q,
     PAPER_R,
     TRACKING_BLOCKS,
@@ -61,20 +62,20 @@ def chunk_key(data_key, chunk):
     return jax.random.fold_in(data_key, chunk)
 
 
-def run_chunk(params, gamma, key, structure):
+def run_chunk(params, gamma, key, structure, learn_batch=1):
     """Collection, learning and the stability check for one chunk of draws ``[c, 5]``."""
     R, K0 = jnp.asarray(PAPER_R), jnp.zeros((N_INPUT, N_STATE + N_REF))
     data = collect_tracking(params, PAPER_Q, [gamma], key=key, structure=structure)
     if structure == "channels":
-        result = blocks.learn_blocks(data, TRACKING_BLOCKS, R, K0)
+        result = blocks.learn_blocks(data, TRACKING_BLOCKS, R, K0, batch_size=learn_batch)
     else:
-        result = learner.learn(data, R, K0)
+        result = learner.learn(data, R, K0, batch_size=learn_batch)
     A, B, _ = rotorcraft.matrices(params)
     margin = oracle.closed_loop_abscissa(A, B, result.K[..., 0, :, :N_STATE])
     return result.K[..., 0, :, :], result.status[..., 0], result.stats.iterations[..., 0], margin
 
 
-def run_all(params, gamma, data_key, chunk_draws, devices, structure, timings=None):
+def run_all(params, gamma, data_key, chunk_draws, devices, structure, timings=None, learn_batch=1):
     """Every chunk, round-robin over ``devices``, one host thread each; results gathered on the host.
 
     Only per-draw arrays come back, so memory is bounded by the chunks in flight.
@@ -88,7 +89,7 @@ def run_all(params, gamma, data_key, chunk_draws, devices, structure, timings=No
         for c in range(first, chunks, len(devices)):
             start = time.perf_counter()
             part = jax.device_put(jax.tree.map(lambda x, c=c: x[c * chunk_draws : (c + 1) * chunk_draws], padded), device)
-            out = run_chunk(part, gamma, chunk_key(data_key, c), structure)
+            out = run_chunk(part, gamma, chunk_key(data_key, c), structure, learn_batch)
             results[c] = [np.asarray(x) for x in jax.block_until_ready(out)]
             if timings is not None:
                 timings.append(time.perf_counter() - start)
@@ -153,16 +154,17 @@ def scipy_are_channels(params, gamma):
     return out
 
 
-def time_learner(structure, params, gamma, data_key, chunk_draws, devices, repeats, K_oracle, oracle_margin):
+def time_learner(structure, params, gamma, data_key, chunk_draws, devices, repeats, K_oracle, oracle_margin,
+                 learn_batch):  # fmt: skip
     """Validate one learner against the oracle, then time its passes: its figures, or SystemExit if invalid."""
     problems = K_oracle.shape[0] * FOLLOWERS
     # Compile (one chunk per device, concurrently), then validate a whole pass against the oracle.
     first_chunks = jax.tree.map(lambda x: x[: chunk_draws * len(devices)], params)
     start = time.perf_counter()
-    run_all(first_chunks, gamma, data_key, chunk_draws, devices, structure)
+    run_all(first_chunks, gamma, data_key, chunk_draws, devices, structure, learn_batch=learn_batch)
     first_call = time.perf_counter() - start
     steady = []
-    K, status, iterations, margin = run_all(params, gamma, data_key, chunk_draws, devices, structure, timings=steady)
+    K, status, iterations, margin = run_all(params, gamma, data_key, chunk_draws, devices, structure, steady, learn_batch)
     compile_s = first_call - float(np.median(steady))
     errors = oracle.gain_error(K, K_oracle)
     converged = status == learner.Status.CONVERGED
@@ -179,10 +181,10 @@ def time_learner(structure, params, gamma, data_key, chunk_draws, devices, repea
     passes, loads = [], []
     for _ in range(repeats):
         start = time.perf_counter()
-        run_all(params, gamma, data_key, chunk_draws, devices, structure)
+        run_all(params, gamma, data_key, chunk_draws, devices, structure, learn_batch=learn_batch)
         passes.append(time.perf_counter() - start)
         loads.append(os.getloadavg()[0])
-    run_all(first_chunks, 2.0 * gamma, data_key, chunk_draws, devices, structure)
+    run_all(first_chunks, 2.0 * gamma, data_key, chunk_draws, devices, structure, learn_batch=learn_batch)
     no_recompile = sizes == (rollout.collect_batch._cache_size(), learner.learn._cache_size())
     per_problem = float(np.median(passes)) / problems
     print(f"{structure}: passes {[round(t, 2) for t in passes]} s, {per_problem * 1e3:.3f} ms per problem, "
@@ -201,6 +203,78 @@ def time_learner(structure, params, gamma, data_key, chunk_draws, devices, repea
     }
 
 
+def learner_flops(structure, iterations):
+    """FLOPs of one problem's collection and learning by the leading terms (bench/_common.py)."""
+    if structure == "full":
+        flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval, iterations)
+        return {"collection": flops["collection"], "learning": flops["learning"]}
+    settings = CHANNEL_SETTINGS
+    sizes = [len(block.states) for block in TRACKING_BLOCKS]
+    return {
+        "collection": sum(
+            _common.decoupled_collection_flops(n, 1, 1, settings.rows, settings.steps_per_interval) for n in sizes
+        ),
+        "learning": sum(
+            _common.problem_flops(n, 1, 1, settings.rows, settings.steps_per_interval, iterations)["learning"] for n in sizes
+        ),
+    }
+
+
+def time_parts(structure, params, gamma, data_key, chunk_draws, learn_batch, repeats):
+    """Where one chunk's time goes on one device, each part compiled and timed on its own (ms per problem).
+
+    Collection (``collect_tracking``), learning (``learn`` / ``learn_blocks``), of which the
+    factorisation is the data matrix's QR (``learner._reduced``, timed alone) and the rest the
+    policy iteration with its verdict; the stability check; and the oracle (the 20-state
+    CARE in JAX, ``oracle.tracking_lqr``, or the four channel CAREs, ``channels.tracking_gains``).
+    """
+    part = jax.tree.map(lambda x: x[:chunk_draws], params)
+    problems = chunk_draws * FOLLOWERS
+    R, K0 = jnp.asarray(PAPER_R), jnp.zeros((N_INPUT, N_STATE + N_REF))
+    key = chunk_key(data_key, 0)
+    A, B, C = rotorcraft.matrices(part)
+
+    def collect(part):
+        return collect_tracking(part, PAPER_Q, [gamma], key=key, structure=structure)
+
+    data = collect(part)
+    pieces = data if structure == "channels" else (data,)
+
+    def learn(data):
+        if structure == "channels":
+            return blocks.learn_blocks(data, TRACKING_BLOCKS, R, K0, batch_size=learn_batch)
+        return learner.learn(data, R, K0, batch_size=learn_batch)
+
+    @jax.jit
+    def factorise(pieces):
+        def one(piece):
+            flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), piece._replace(gamma=None, max_abs_state=None))
+            peak = jnp.broadcast_to(piece.max_abs_state.reshape(-1, 1), piece.delta_xx.shape[:3]).reshape(-1)
+            return jax.lax.map(lambda args: learner._reduced(args[0]._replace(max_abs_state=args[1])), (flat, peak))
+
+        return [one(piece) for piece in pieces]
+
+    K = learn(data).K[..., 0, :, :]
+    if structure == "channels":
+        solve_oracle = jax.jit(lambda A, B, C: channels.tracking_gains(A, B, C, jnp.diag(PAPER_Q), jnp.diag(PAPER_R), gamma))
+    else:
+        solve_oracle = jax.jit(lambda A, B, C: oracle.tracking_lqr(A, B, C, PAPER_Q, PAPER_R, gamma))
+    stability = jax.jit(lambda A, B, K: oracle.closed_loop_abscissa(A, B, K[..., :N_STATE]))
+    parts = {
+        "collection": (collect, part),
+        "learning": (learn, data),
+        "factorisation": (factorise, pieces),
+        "stability_check": (stability, A, B, K),
+        "oracle": (solve_oracle, A, B, C),
+    }
+    out = {}
+    for name, (fn, *fn_args) in parts.items():
+        median, *_ = _common.timed(fn, *fn_args, repeats=repeats)
+        out[name] = 1e3 * median / problems
+    out["policy_iteration_and_verdict"] = out["learning"] - out["factorisation"]
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--draws", type=int, default=100, help="five-follower draws (default 100 = 500 problems)")
@@ -210,6 +284,7 @@ def main(argv=None):
     parser.add_argument("--reference-problems", type=int, default=3, help="problems run through the NumPy/SciPy reference")
     parser.add_argument("--devices", type=int, default=os.cpu_count(), help="CPU devices, one chunk each at a time")
     parser.add_argument("--learners", default="channels,full", help="which learners to time: channels, full or both")
+    parser.add_argument("--learn-batch", type=int, default=32, help="channel problems learned together (batch_size)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     structures = [part.strip() for part in args.learners.split(",") if part.strip()]
@@ -224,13 +299,30 @@ def main(argv=None):
     problems = args.draws * FOLLOWERS
     chunk_draws = min(args.chunk_draws, args.draws)
     K_oracle, oracle_margin = oracle_gains(params, args.gamma, chunk_draws)
+    learn_batch = {"channels": args.learn_batch, "full": 1}  # the full learner's problems are learned one at a time
     timed = {
         structure: time_learner(
-            structure, params, args.gamma, data_key, chunk_draws, devices, args.repeats, K_oracle, oracle_margin
+            structure,
+            params,
+            args.gamma,
+            data_key,
+            chunk_draws,
+            devices,
+            args.repeats,
+            K_oracle,
+            oracle_margin,
+            learn_batch[structure],
         )  # fmt: skip
         for structure in structures
     }
     rss = _common.peak_rss_mb()
+    splits = {
+        structure: time_parts(structure, params, args.gamma, data_key, chunk_draws, learn_batch[structure], args.repeats)
+        for structure in structures
+    }
+    for structure, split in splits.items():
+        print(f"{structure}: where the time goes (ms per problem, one device): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in split.items()))  # fmt: skip
 
     # The reference, one agent at a time, on the 290-unknown problem (its own 30 episodes).
     ref_times, ref_errors, ref_vs_rfjax = [], [], []
@@ -306,6 +398,13 @@ def main(argv=None):
             "channels_max_error_vs_oracle": ch["max_error_vs_oracle"],
             "channels_mean_iterations": ch["mean_iterations"],
         })  # fmt: skip
+    for structure, split in splits.items():
+        flops = learner_flops(structure, timed[structure]["mean_iterations"])
+        result[f"{structure}_time_split_ms_per_problem"] = split
+        result[f"{structure}_flops_per_problem"] = flops
+        result[f"{structure}_achieved_gflops_by_part"] = {
+            part: flops[part] / (split[part] * 1e-3) / 1e9 for part in ("collection", "learning")
+        }
     if len(timed) == 2:
         result["full_over_channels_time"] = timed["full"]["s_per_problem"] / timed["channels"]["s_per_problem"]
     result.update({

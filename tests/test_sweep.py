@@ -397,6 +397,8 @@ def test_two_devices_match_one(reference, tmp_path, cache):
                 continue
             if key == "gain_rel_error":
                 assert abs(x - y) <= float(a["error_estimate"]), (x, y)
+            elif key == "error_estimate":  # from a residual at roundoff level, written to 4 digits: one unit of the last
+                assert abs(x - y) <= 1e-3 * max(abs(x), abs(y)), (x, y)
             elif key in ("iterations", "rank", "draw", "follower"):
                 assert x == y, key
             else:
