@@ -246,13 +246,14 @@ def time_parts(structure, params, gamma, data_key, chunk_draws, learn_batch, rep
         return learner.learn(data, R, K0, batch_size=learn_batch)
 
     @jax.jit
-    def factorise(pieces):
-        def one(piece):
+    def factorise(pieces):  # as learn runs it: blocks of one size together, learn_batch problems at a time
+        by_size = {}
+        for piece in pieces:
             flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[3:]), piece._replace(gamma=None, max_abs_state=None))
-            peak = jnp.broadcast_to(piece.max_abs_state.reshape(-1, 1), piece.delta_xx.shape[:3]).reshape(-1)
-            return jax.lax.map(lambda args: learner._reduced(args[0]._replace(max_abs_state=args[1])), (flat, peak))
-
-        return [one(piece) for piece in pieces]
+            peak = jnp.broadcast_to(piece.max_abs_state[..., None], piece.delta_xx.shape[:3]).reshape(-1)
+            by_size.setdefault(piece.delta_xx.shape[-1], []).append(flat._replace(max_abs_state=peak))
+        groups = [jax.tree.map(lambda *x: jnp.concatenate(x), *group) for group in by_size.values()]
+        return [learner._map_in_batches(learner._reduced, group, learn_batch) for group in groups]
 
     K = learn(data).K[..., 0, :, :]
     if structure == "channels":

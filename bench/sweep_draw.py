@@ -6,7 +6,8 @@ part is compiled apart and timed after compilation, median of ``--repeats`` roun
 ms a draw:
 
 - the whole step (``evaluate_draw``), for reference;
-- collection and learning (``step.learn_draw``);
+- collection and learning (``step.learn_draw``): every γ from the data at the smallest
+  rediscounted (the default), and in the same process from data recorded at each γ;
 - the certificate of every learned gain and γ_c from data (``step._certificate_fields``);
 - the oracle's γ_c (``channels.critical_discounts``), with α(γ) from the Hamiltonian's
   eigenvalues, and in the same process the same search on the CARE's gain (the baseline);
@@ -57,7 +58,10 @@ def main(argv=None) -> dict:
     q, r = jnp.diagonal(Q), jnp.diagonal(R)
     draws = jnp.arange(opts.draws)
 
-    learn = jax.jit(lambda d: jax.lax.map(lambda x: step.learn_draw(x, *shared[:-1], shape=shape), d))
+    def learn_with(shape):
+        return jax.jit(lambda d: jax.lax.map(lambda x: step.learn_draw(x, *shared[:-1], shape=shape), d))
+
+    learn = learn_with(shape)
     drawn = jax.block_until_ready(learn(draws))
     theta = drawn.params.stack()  # [D, F, 18]
 
@@ -87,6 +91,10 @@ def main(argv=None) -> dict:
     parts = {
         "whole draw (evaluate_draw)": (whole, (draws,)),
         "collection + learning": (learn, (draws,)),
+        "collection + learning, data recorded at each γ (baseline)": (
+            learn_with(shape._replace(discount_data="recorded")),
+            (draws,),
+        ),
         "certificate + γ_c from data": (per_draw(certificate), (drawn.data, drawn.learned)),
         "oracle γ_c, Hamiltonian": (gamma_c("hamiltonian"), (theta,)),
         "oracle γ_c, CARE (baseline)": (gamma_c("care"), (theta,)),
@@ -121,6 +129,8 @@ def main(argv=None) -> dict:
         "parts": results,
         "sum_of_parts_ms_per_draw": sum(ms(k) for k in parts if "whole" not in k and "baseline" not in k),
         "certificate_share_of_learning": ms("certificate + γ_c from data") / ms("collection + learning"),
+        "learning_speedup_rediscounted_vs_recorded": ms("collection + learning, data recorded at each γ (baseline)")
+        / ms("collection + learning"),
         "gamma_critical_speedup_hamiltonian_vs_care": ms("oracle γ_c, CARE (baseline)") / ms("oracle γ_c, Hamiltonian"),
         "tracking_speedup_channels_vs_whole": ms("oracle tracking gains, 20 states (baseline)")
         / ms("oracle tracking gains, channels"),

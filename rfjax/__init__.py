@@ -28,11 +28,11 @@ from .certificate import Certificate as Certificate
 from .certificate import Verdict as Verdict
 from .certificate import certify as certify
 from .certificate import gamma_critical_from_data as gamma_critical_from_data
-from .certificate import rediscount as rediscount
 from .data import BellmanData as BellmanData
 from .data import DataSettings as DataSettings
 from .data import MeasurementNoise as MeasurementNoise
 from .data import Sinusoids as Sinusoids
+from .data import rediscount as rediscount
 from .formation import Graph as Graph
 from .formation import make_graph as make_graph
 from .learner import LearningError as LearningError

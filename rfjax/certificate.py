@@ -35,7 +35,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 
 from ._vech import off_diagonal_weights, unvech, vech, vech_indices, vech_size
-from .data import BellmanData
+from .data import BellmanData, at_smallest_discount
 from .learner import (
     DEFAULT_MAX_ITERS,
     DEFAULT_TOL,
@@ -433,13 +433,6 @@ def _check_gain(data: BellmanData, K) -> tuple[tuple[int, ...], tuple[int, ...]]
     return batch, lead[len(batch) :] if lead else ()
 
 
-def _at_smallest_discount(data: BellmanData, x):
-    """``x [..., G, *rest]`` (a field of ``data``) at the data's smallest recorded discount: ``[..., 1, *rest]``."""
-    batch = data.max_abs_state.shape
-    g0 = jnp.argmin(data.gamma, axis=-1)
-    return jnp.take_along_axis(x, g0.reshape(batch + (1,) * (x.ndim - len(batch))), axis=len(batch))
-
-
 @partial(jax.jit, static_argnames=("extra",))
 def _certify(data: BellmanData, K, weight, rtol, *, extra) -> tuple[Certificate, _Problem]:
     """The certificates ``[..., *extra]`` and each problem's identification ``[...]`` (for the refinement)."""
@@ -450,7 +443,7 @@ def _certify(data: BellmanData, K, weight, rtol, *, extra) -> tuple[Certificate,
 
     # One recorded discount serves every γ_e: the smallest (the widest weight over each interval).
     def pick(x):  # [..., G, *rest] -> [size, *rest]
-        return _at_smallest_discount(data, x).reshape((size,) + x.shape[len(batch) + 1 :])
+        return at_smallest_discount(data, x).reshape((size,) + x.shape[len(batch) + 1 :])
 
     args = (pick(data.delta_xx), pick(data.int_xx), pick(data.int_xu), pick(data.gamma), data.max_abs_state.reshape(size))
 
@@ -494,32 +487,6 @@ def certify(data: BellmanData, K, *, weight=None, rank_rtol=None) -> Certificate
     N = np.shape(data.delta_xx)[-2]
     rtol = default_rank_rtol(N, vech_size(s) + np.shape(K)[-2] * s) if rank_rtol is None else float(rank_rtol)
     return _certify(data, jnp.asarray(K, jnp.float64), jnp.asarray(weight), rtol, extra=tuple(extra))[0]
-
-
-def rediscount(data: BellmanData, gammas) -> BellmanData:
-    """The data of eq. (28) at other discounts, exactly, from the data recorded at the smallest one.
-
-    For every symmetric D, vech2(δ_γ0)·vech(D) + (γ0 - γ) ⟨D, Ixx_γ0⟩ is what δ at γ gives in
-    the Bellman equation of a γ-discounted value (the identity of DESIGN §8), so the rows
-    (δ_γ0 + (γ0 - γ) Ixx_γ0, Ixx_γ0, Ixu_γ0, Ic_γ0) define the same least-squares problem
-    as data recorded with the weights of γ would. ``data`` has ``[..., G, N, ...]``;
-    ``gammas [G']`` (any sign); returns BellmanData with ``[..., G', N, ...]``.
-    """
-    gammas = jnp.asarray(gammas, jnp.float64)
-    if gammas.ndim != 1:
-        raise ValueError(f"gammas: must be a 1-D list of discounts, got shape {gammas.shape}")
-    batch = data.max_abs_state.shape
-    pick = partial(_at_smallest_discount, data)
-    gamma0, ixx = pick(data.gamma), pick(data.int_xx)
-    G = gammas.shape[0]
-
-    def spread(x):
-        return jnp.broadcast_to(x, batch + (G,) + x.shape[len(batch) + 1 :])
-
-    delta = pick(data.delta_xx) + (gamma0 - gammas)[..., None, None] * ixx
-    return BellmanData(
-        delta, spread(ixx), spread(pick(data.int_xu)), spread(pick(data.int_cost)), spread(gammas), data.max_abs_state
-    )
 
 
 def gamma_critical_from_data(gammas, certificate: Certificate) -> GammaCritical:
@@ -679,7 +646,7 @@ def _refine(data, R, gammas, K, abscissa, found: GammaCritical, needed_below, pr
     K = K[..., :states]  # the probes learn K_f on the plant's own states
     # The probes read only the data at the smallest recorded discount (rediscounted exactly to theirs).
     fields = (data.delta_xx, data.int_xx, data.int_xu, data.int_cost, data.gamma)
-    recorded = tuple(_at_smallest_discount(data, x).squeeze(len(batch)) for x in fields)
+    recorded = tuple(at_smallest_discount(data, x).squeeze(len(batch)) for x in fields)
     args = (recorded + (data.max_abs_state,), K, abscissa, found, needed_below, problems)
     flat = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(batch) :]), args)
     weight = jnp.eye(states)

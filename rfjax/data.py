@@ -3,7 +3,8 @@
 The model-free boundary runs through this module. :mod:`rfjax.rollout` (which knows the
 model and uses it only to produce trajectories) writes :class:`BellmanData`; the learner
 (:mod:`rfjax.learner`) reads it and never sees A, B or C. Both import this module, and
-neither imports the other.
+neither imports the other. :func:`rediscount` turns data recorded at one discount into
+the data of any other, exactly, from the data alone.
 
 For each interval [t, t+T] and each discount factor γ (DESIGN §4)::
 
@@ -15,9 +16,11 @@ For each interval [t, t+T] and each discount factor γ (DESIGN §4)::
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 # The built-in exploration's default band [rad/s] and number of tones per input.
 OMEGA_MIN, OMEGA_MAX = 0.1, 10.0
@@ -36,6 +39,39 @@ class BellmanData(NamedTuple):
     int_cost: jax.Array  # [G, N]          ∫ e^{-γ(τ-t)} eᵀ Q e
     gamma: jax.Array  # [G]
     max_abs_state: jax.Array  # []  largest |X| seen (divergence check)
+
+
+def at_smallest_discount(data: BellmanData, x):
+    """``x [..., G, *rest]`` (a field of ``data``) at the data's smallest recorded discount: ``[..., 1, *rest]``."""
+    batch = data.max_abs_state.shape
+    g0 = jnp.argmin(data.gamma, axis=-1)
+    return jnp.take_along_axis(x, g0.reshape(batch + (1,) * (x.ndim - len(batch))), axis=len(batch))
+
+
+def rediscount(data: BellmanData, gammas) -> BellmanData:
+    """The data of eq. (28) at other discounts, exactly, from the data recorded at the smallest one.
+
+    For every symmetric D, vech2(δ_γ0)·vech(D) + (γ0 - γ) ⟨D, Ixx_γ0⟩ is what δ at γ gives in
+    the Bellman equation of a γ-discounted value (the identity of DESIGN §8), so the rows
+    (δ_γ0 + (γ0 - γ) Ixx_γ0, Ixx_γ0, Ixu_γ0, Ic_γ0) define the same least-squares problem
+    as data recorded with the weights of γ would. ``data`` has ``[..., G, N, ...]``;
+    ``gammas [G']`` (any sign); returns BellmanData with ``[..., G', N, ...]``.
+    """
+    gammas = jnp.asarray(gammas, jnp.float64)
+    if gammas.ndim != 1:
+        raise ValueError(f"gammas: must be a 1-D list of discounts, got shape {gammas.shape}")
+    batch = data.max_abs_state.shape
+    pick = partial(at_smallest_discount, data)
+    gamma0, ixx = pick(data.gamma), pick(data.int_xx)
+    G = gammas.shape[0]
+
+    def spread(x):
+        return jnp.broadcast_to(x, batch + (G,) + x.shape[len(batch) + 1 :])
+
+    delta = pick(data.delta_xx) + (gamma0 - gammas)[..., None, None] * ixx
+    return BellmanData(
+        delta, spread(ixx), spread(pick(data.int_xu)), spread(pick(data.int_cost)), spread(gammas), data.max_abs_state
+    )
 
 
 class DataSettings(NamedTuple):

@@ -21,7 +21,7 @@ import numpy as np
 from . import _checks, channels
 from ._vech import vech_size
 from .blocks import check_block_gain, check_decoupled, learn_blocks
-from .data import BellmanData, Block, DataSettings
+from .data import BellmanData, Block, DataSettings, rediscount
 from .formation import N_REF
 from .learner import DEFAULT_ACCURACY, DEFAULT_MAX_ITERS, DEFAULT_TOL, LearnResult, learn
 from .lqr import check_measurement_noise, exploration_spec
@@ -37,6 +37,8 @@ CHANNEL_SETTINGS = TRACKING_SETTINGS._replace(episodes=4)
 PAPER_Q = 100.0 * np.eye(4)
 PAPER_R = np.eye(4)
 STRUCTURES = ("channels", "full")
+# How every γ's data are had: weighted at that γ (the paper), or rediscounted from the smallest (DESIGN §8).
+DISCOUNT_DATA = ("recorded", "rediscounted")
 
 
 def _structure(structure: str) -> str:
@@ -184,6 +186,7 @@ def learn_tracking(
     method: str = "qr",
     keep_history: bool = False,
     structure: str = "channels",
+    discount_data: str = "recorded",
 ) -> tuple[LearnResult, BellmanData | tuple[BellmanData, ...]]:
     """Learn every follower's gain K_fs [4, 20] for every γ, model-free.
 
@@ -200,20 +203,30 @@ def learn_tracking(
     else; ``Q``, ``R`` and ``K0`` must not couple channels (diagonal weights). The result's
     ``blocks`` holds each channel's own result (status, rank, cond per channel).
     ``"full"`` is the paper's own formulation, one 290-unknown problem per follower.
-    Returns the result and the data it was learned from (a tuple of four BellmanData
-    for the channels).
+
+    ``discount_data="recorded"`` learns each γ from the flight's data weighted at that γ
+    (eq. 28 as the paper records it); ``"rediscounted"`` records the flight's data at the
+    smallest γ only and turns them into every other γ's, exactly and from the data alone
+    (:func:`rfjax.rediscount`): rows of the same Bellman equations, better conditioned at
+    large γ (DESIGN §8). Returns the result and the data it was learned from (a tuple of
+    four BellmanData for the channels).
     """
     structure = _structure(structure)
-    _gammas(gammas, allow_zero=False)
+    gammas = _gammas(gammas, allow_zero=False)
+    if discount_data not in DISCOUNT_DATA:
+        raise ValueError(f"discount_data: must be one of {', '.join(DISCOUNT_DATA)}, got {discount_data!r}")
     R = _checks.as_float_array("R", R, 2)
     _checks.square("R", R, 4)
     _checks.positive_semidefinite("R", R, strict=True)
     if structure == "channels":
         check_decoupled("R", R, TRACKING_BLOCKS, "inputs")
+    recorded = gammas if discount_data == "recorded" else np.min(gammas, keepdims=True)
     data = collect_tracking(
-        params, Q, gammas, key=key, settings=settings, K0=K0, initial_states=initial_states, exploration=exploration,
+        params, Q, recorded, key=key, settings=settings, K0=K0, initial_states=initial_states, exploration=exploration,
         measurement_noise=measurement_noise, structure=structure,
     )  # fmt: skip
+    if discount_data == "rediscounted":
+        data = tuple(rediscount(d, gammas) for d in data) if structure == "channels" else rediscount(data, gammas)
     K0 = jnp.zeros((N_INPUT, N_STATE + N_REF)) if K0 is None else jnp.asarray(K0)
     options = dict(max_iters=max_iters, tol=tol, accuracy=accuracy, method=method, keep_history=keep_history)
     if structure == "channels":

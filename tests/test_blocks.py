@@ -173,6 +173,28 @@ def test_warm_start_along_the_grid_reaches_the_same_gains_in_fewer_iterations():
     np.testing.assert_array_equal(down.stats.iterations[:, ::-1], cold.stats.iterations)
 
 
+def test_data_rediscounted_from_the_smallest_gamma_learn_every_gamma():
+    # One flight recorded at the smallest γ serves every γ, exactly (DESIGN §8): at that γ the
+    # data and the gain are the recorded ones; at γ = 24 (the data discounted by e^{-2.4}
+    # within an interval) the rediscounted data give the oracle's gain, converged.
+    params = jax.tree.map(lambda x: x[0], rotorcraft.sample(jax.random.PRNGKey(6), 1, 3))
+    gammas = [1.0, 24.0]
+    key = jax.random.PRNGKey(5)
+    recorded, data = rfjax.learn_tracking(params, gammas, key=key)
+    again, moved = rfjax.learn_tracking(params, gammas, key=key, discount_data="rediscounted")
+    for ours, theirs in zip(moved, data):  # one γ accumulated instead of two: equal to roundoff
+        for field in ("delta_xx", "int_xx", "int_xu", "int_cost"):
+            np.testing.assert_allclose(getattr(ours, field)[:, 0], getattr(theirs, field)[:, 0], rtol=1e-12, atol=1e-14)
+        np.testing.assert_array_equal(ours.int_xx[:, 1], ours.int_xx[:, 0])  # the weights of γ = 1 serve γ = 24
+    assert np.max(oracle.gain_error(again.K[:, 0], recorded.K[:, 0])) < 1e-9
+    A, B, C = rotorcraft.matrices(params)
+    best = oracle.tracking_lqr(A[:, None], B[:, None], C[:, None], PAPER_Q, PAPER_R, jnp.asarray(gammas))
+    assert np.all(again.status == Status.CONVERGED)
+    assert np.max(oracle.gain_error(again.K, best.K)) < 1e-6
+    with pytest.raises(ValueError, match="discount_data: must be one of recorded, rediscounted"):
+        rfjax.learn_tracking(params, gammas, key=key, discount_data="smallest")
+
+
 def test_tracking_channels_are_the_rotorcraft_axes():
     assert [b.states for b in TRACKING_BLOCKS] == [(0, 1, 2, 3, 12, 16), (4, 5, 6, 7, 13, 17), (8, 9, 14, 18),
                                                    (10, 11, 15, 19)]  # fmt: skip

@@ -22,10 +22,9 @@ from rfjax.certificate import (
     _smallest_eigenpair,
     certify,
     gamma_critical_from_data,
-    rediscount,
     refine_gamma_critical,
 )
-from rfjax.data import DataSettings, MeasurementNoise
+from rfjax.data import DataSettings, MeasurementNoise, rediscount
 from rfjax.learner import Status, _noise_level_factor, learn
 from rfjax.rollout import collect_problems
 from rfjax.sweep import sweep_keys

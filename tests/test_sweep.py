@@ -74,10 +74,13 @@ def snapshot(folder) -> dict:
 
 @pytest.fixture(scope="module")
 def learned(reference):
-    """learn_tracking on each draw of the small sweep alone, through the public entry point: {d: (result, data)}."""
+    """learn_tracking on each draw of the small sweep alone, through the public entry point: {d: (result, data)}.
+
+    With the sweep's default data: every γ from the flight's data at the smallest, rediscounted."""
     params_key, data_key = sweep.sweep_keys(1)
     values = np.asarray(rotorcraft.sample(params_key, 3, 2).stack())
-    return {d: learn_tracking(rotorcraft.RotorcraftParams.from_array(values[d]), GAMMAS, key=jax.random.fold_in(data_key, d))
+    return {d: learn_tracking(rotorcraft.RotorcraftParams.from_array(values[d]), GAMMAS, key=jax.random.fold_in(data_key, d),
+                              discount_data="rediscounted")
             for d in range(3)}  # fmt: skip
 
 

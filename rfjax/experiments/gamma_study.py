@@ -149,6 +149,14 @@ OPTIONS = [
         "also learn each follower's output regulator from a flight of its own, against the oracle (0.13-0.3 s a follower)",
         _boolean,
     ),
+    Option(
+        "discount_data",
+        str,
+        DEFAULTS.discount_data,
+        "learn every γ from the flight's data at the smallest γ rediscounted exactly (rediscounted), or from its data "
+        "weighted at each γ (recorded, as the paper records them)",
+        _text,
+    ),
     Option("noise_scale", float, DEFAULTS.noise_scale, "RMS of the exploration on every input", positive_float),
     Option("max_iters", int, DEFAULTS.max_iters, "policy-iteration cap", positive_int),
     Option("tol", float, DEFAULTS.tol, "policy-iteration tolerance on the relative change of K", positive_float),

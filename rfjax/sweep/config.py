@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 from .._defaults import GAMMA_MAX
 from ..learner import DEFAULT_MAX_ITERS, DEFAULT_TOL
-from ..tracking import PAPER_Q, PAPER_R, STRUCTURES, TRACKING_SETTINGS, default_settings, problem_sizes
+from ..tracking import DISCOUNT_DATA, PAPER_Q, PAPER_R, STRUCTURES, TRACKING_SETTINGS, default_settings, problem_sizes
 
 LEARNER_EPISODES = {structure: default_settings(structure).episodes for structure in STRUCTURES}
 
@@ -37,6 +37,7 @@ class Shape(NamedTuple):
     max_iters: int
     learner: str = "channels"  # "channels" (four decoupled channels) or "full" (the 290-unknown problem)
     regulator: bool = False  # learn each follower's output regulator too (its own data, rfjax.regulator)
+    discount_data: str = "rediscounted"  # every γ from the data at the smallest γ, or "recorded" at each
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +60,11 @@ class SweepConfig:
     gamma_max: float = GAMMA_MAX  # γ_c = inf means Hurwitz up to this γ
     learner: str = "channels"  # structure of the learner: see rfjax.tracking.learn_tracking
     regulator: bool = False  # also learn each follower's output regulator from its own data (costly)
+    discount_data: str = "rediscounted"  # see rfjax.tracking.learn_tracking
 
     def __post_init__(self):
+        if self.discount_data not in DISCOUNT_DATA:
+            raise ValueError(f"--discount-data: must be one of {', '.join(DISCOUNT_DATA)}, got {self.discount_data!r}")
         if self.learner not in STRUCTURES:
             raise ValueError(f"--learner: must be one of {', '.join(STRUCTURES)}, got {self.learner!r}")
         if not isinstance(self.regulator, bool):
@@ -78,7 +82,7 @@ class SweepConfig:
     def shape(self) -> Shape:
         return Shape(
             self.followers, self.steps_per_interval, self.intervals, self.episodes, self.max_iters, self.learner,
-            self.regulator,
+            self.regulator, self.discount_data,
         )  # fmt: skip
 
     def as_dict(self) -> dict:

@@ -28,7 +28,7 @@ from .._vech import vech_size
 from ..blocks import learn_blocks
 from ..certificate import Certificate, GammaCritical, Verdict, _certify, _gamma_critical, _refine
 from ..channels import critical_discounts, tracking_gains
-from ..data import DataSettings
+from ..data import DataSettings, rediscount
 from ..formation import N_REF, leader_matrices
 from ..learner import DEFAULT_ACCURACY, default_rank_rtol, learn
 from ..output_regulation import GAMMA_START, REGULATOR_SETTINGS
@@ -109,9 +109,10 @@ def learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, *, sh
     """Draw ``draw``'s followers, their flight data and learned gains at every γ (the learning part of a draw).
 
     The data collection is that of :func:`rfjax.tracking.collect_tracking` with
-    ``key = fold_in(data_key, draw)``.
+    ``key = fold_in(data_key, draw)``, and the data every γ is learned from are those of
+    :func:`rfjax.tracking.learn_tracking` with the sweep's ``discount_data``.
     """
-    F, G, E = shape.followers, gammas.shape[0], shape.episodes
+    F, E = shape.followers, shape.episodes
     n = N_STATE + N_REF
     params, cfg = sample_draws(k_params, draw[None], F)
     params = jax.tree.map(lambda x: x[0], params)
@@ -121,11 +122,14 @@ def learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, *, sh
     K0 = jnp.zeros((N_INPUT, n))
     settings = DataSettings(dt, shape.steps_per_interval, shape.intervals, E, noise_scale)
     blocks = TRACKING_BLOCKS if shape.learner == "channels" else None
+    recorded = gammas if shape.discount_data == "recorded" else jnp.min(gammas, keepdims=True)
     data = collect_problems(
         system.A, system.B, system.C, jnp.broadcast_to(Q, (F, 4, 4)), jnp.broadcast_to(K0, (F, N_INPUT, n)),
-        random_initial_states(k_x0, (F,), E), jnp.broadcast_to(gammas, (F, G)), k_noise, settings, blocks=blocks,
-        decoupled=blocks is not None,
+        random_initial_states(k_x0, (F,), E), jnp.broadcast_to(recorded, (F, recorded.shape[0])), k_noise, settings,
+        blocks=blocks, decoupled=blocks is not None,
     )  # fmt: skip  # the model does not couple the channels: each is flown as its own plant
+    if shape.discount_data == "rediscounted":
+        data = rediscount(data, gammas) if blocks is None else tuple(rediscount(d, gammas) for d in data)
     if blocks is None:
         learned = learn(data, R, K0, max_iters=shape.max_iters, tol=tol)
     else:
