@@ -230,11 +230,11 @@ def _measured_signals(A, B, C, K0, Xk, X_last, w, dt):
 def _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled):
     """Each block's :class:`_Signals` (without blocks, the whole plant's), and the largest |X| of the flight.
 
-    The whole plant is flown. Each block's signals are read off the whole flight's, or with
-    ``decoupled`` (A, B, C and K0 known not to couple the blocks) computed from the block's
-    own part of the model: the plant is reordered block by block, so that a block's states
-    are one contiguous slice, and each block's stages come from its own small RK4 maps.
-    The same signals to roundoff, without the products with the model's zeros across blocks.
+    Without ``decoupled`` the whole plant is flown and each block's signals are read off the
+    whole flight's. With it (A, B, C and K0 known not to couple the blocks) each block is
+    flown on its own part of the model: its steps by :func:`_steps_by_convolution`, its
+    stages from its own small RK4 maps, blocks of one shape as one vectorised flight. The
+    same signals to roundoff, without the products with the model's zeros across blocks.
     """
     n, m = B.shape
     if not decoupled:
@@ -307,7 +307,7 @@ def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
                 stages,
                 signal.inputs + noise.input[u] * z_u[..., u],
                 signal.errors + noise.error[o] * z_e[..., o],
-            )  # fmt: skip
+            )
         )
     return out
 

@@ -110,8 +110,9 @@ def collect_tracking(
     from ``fold_in(key, i)``. ``exploration`` and ``measurement_noise`` as for
     :func:`rfjax.learn_lqr` (an exploration amplitude overrides ``settings.noise_scale``).
     ``structure="channels"`` records each channel's data from its own signals
-    (:data:`TRACKING_BLOCKS`; ``Q`` and ``K0`` must not couple channels) and returns a tuple
-    of four BellmanData (x, y, z, ψ); ``"full"`` returns one BellmanData of the 20-state
+    (:data:`TRACKING_BLOCKS`; ``Q`` and ``K0`` must not couple channels), each channel flown
+    as its own plant (the model does not couple them: ``rollout.collect``'s ``decoupled``),
+    and returns a tuple of four BellmanData (x, y, z, ψ); ``"full"`` returns one BellmanData of the 20-state
     problem. Either has batch ``[...]``. ``settings`` defaults to :data:`CHANNEL_SETTINGS`
     or :data:`TRACKING_SETTINGS`.
     """
