@@ -41,6 +41,18 @@ STRUCTURES = ("channels", "full")
 DISCOUNT_DATA = ("recorded", "rediscounted")
 
 
+def recorded_discounts(gammas, discount_data: str):
+    """The discounts a flight's data are recorded at for learning ``gammas``: all of them, or the smallest."""
+    return gammas if discount_data == "recorded" else jnp.min(jnp.asarray(gammas), keepdims=True)
+
+
+def at_every_discount(data, gammas, discount_data: str):
+    """The data recorded at :func:`recorded_discounts`, at every γ of ``gammas`` (one BellmanData or one per block)."""
+    if discount_data == "recorded":
+        return data
+    return rediscount(data, gammas) if isinstance(data, BellmanData) else tuple(rediscount(d, gammas) for d in data)
+
+
 def _structure(structure: str) -> str:
     if structure not in STRUCTURES:
         raise ValueError(
@@ -221,13 +233,11 @@ def learn_tracking(
     _checks.positive_semidefinite("R", R, strict=True)
     if structure == "channels":
         check_decoupled("R", R, TRACKING_BLOCKS, "inputs")
-    recorded = gammas if discount_data == "recorded" else np.min(gammas, keepdims=True)
     data = collect_tracking(
-        params, Q, recorded, key=key, settings=settings, K0=K0, initial_states=initial_states, exploration=exploration,
-        measurement_noise=measurement_noise, structure=structure,
+        params, Q, recorded_discounts(gammas, discount_data), key=key, settings=settings, K0=K0,
+        initial_states=initial_states, exploration=exploration, measurement_noise=measurement_noise, structure=structure,
     )  # fmt: skip
-    if discount_data == "rediscounted":
-        data = tuple(rediscount(d, gammas) for d in data) if structure == "channels" else rediscount(data, gammas)
+    data = at_every_discount(data, gammas, discount_data)
     K0 = jnp.zeros((N_INPUT, N_STATE + N_REF)) if K0 is None else jnp.asarray(K0)
     options = dict(max_iters=max_iters, tol=tol, accuracy=accuracy, method=method, keep_history=keep_history)
     if structure == "channels":

@@ -28,14 +28,14 @@ from .._vech import vech_size
 from ..blocks import learn_blocks
 from ..certificate import Certificate, GammaCritical, Verdict, _certify, _gamma_critical, _refine
 from ..channels import critical_discounts, tracking_gains
-from ..data import DataSettings, rediscount
+from ..data import DataSettings
 from ..formation import N_REF, leader_matrices
 from ..learner import DEFAULT_ACCURACY, default_rank_rtol, learn
 from ..output_regulation import GAMMA_START, REGULATOR_SETTINGS
 from ..regulator import regulator_from_data
 from ..rollout import collect_problems
 from ..rotorcraft import N_INPUT, N_STATE, matrices, sample_draws
-from ..tracking import TRACKING_BLOCKS, random_initial_states
+from ..tracking import TRACKING_BLOCKS, at_every_discount, random_initial_states, recorded_discounts
 from .config import Shape, SweepConfig
 
 # Leader state ς of the paper scenario (DESIGN §2) that the bias column is evaluated at:
@@ -129,14 +129,13 @@ def learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, *, sh
     K0 = jnp.zeros((N_INPUT, n))
     settings = DataSettings(dt, shape.steps_per_interval, shape.intervals, E, noise_scale)
     blocks = TRACKING_BLOCKS if shape.learner == "channels" else None
-    recorded = gammas if shape.discount_data == "recorded" else jnp.min(gammas, keepdims=True)
+    recorded = recorded_discounts(gammas, shape.discount_data)
     data = collect_problems(
         system.A, system.B, system.C, jnp.broadcast_to(Q, (F, 4, 4)), jnp.broadcast_to(K0, (F, N_INPUT, n)),
         random_initial_states(k_x0, (F,), E), jnp.broadcast_to(recorded, (F, recorded.shape[0])), k_noise, settings,
         blocks=blocks, decoupled=blocks is not None,
     )  # fmt: skip  # the model does not couple the channels: each is flown as its own plant
-    if shape.discount_data == "rediscounted":
-        data = rediscount(data, gammas) if blocks is None else tuple(rediscount(d, gammas) for d in data)
+    data = at_every_discount(data, gammas, shape.discount_data)
     if blocks is None:
         learned = learn(data, R, K0, max_iters=shape.max_iters, tol=tol)
     else:
