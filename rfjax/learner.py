@@ -733,7 +733,7 @@ def learn(
         return jax.tree.map(lambda x: x.reshape(batch + (gammas,) + x.shape[1:]), out)
     if data.gamma is None:
         raise ValueError("learn: warm_start needs data.gamma, the discount of each γ (as rfjax.rollout records it)")
-    flat = [x.reshape((size,) + x.shape[len(batch) :]) for x in problem_args]
+    peak_f, R_f, K0_f, *options = (x.reshape((size,) + x.shape[len(batch) :]) for x in problem_args)  # [size, ...]
 
     def along_gamma(x):  # [..., G, *s] -> [G, size, *s]
         return jnp.moveaxis(x.reshape((size, gammas) + x.shape[len(batch) + 1 :]), 1, 0)
@@ -741,12 +741,12 @@ def learn(
     def next_gamma(previous, at):
         K_prev, converged_prev, gamma_prev = previous
         gamma, *fields_at = at
-        start = jnp.where((converged_prev & (gamma_prev <= gamma))[:, None, None], K_prev, flat[2])
-        out = solve_all(tuple(fields_at) + (flat[0], flat[1], start) + tuple(flat[3:]))
+        start = jnp.where((converged_prev & (gamma_prev <= gamma))[:, None, None], K_prev, K0_f)
+        out = solve_all((*fields_at, peak_f, R_f, start, *options))
         return (out.K, out.status == Status.CONVERGED, gamma), out
 
     gamma = along_gamma(jnp.broadcast_to(data.gamma, batch + (gammas,)))
-    previous = (flat[2], jnp.zeros(size, bool), gamma[0])
+    previous = (K0_f, jnp.zeros(size, bool), gamma[0])
     out = jax.lax.scan(next_gamma, previous, (gamma,) + tuple(map(along_gamma, fields)))[1]  # [G, size, ...]
     return jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1).reshape(batch + (gammas,) + x.shape[2:]), out)
 

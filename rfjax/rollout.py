@@ -156,15 +156,15 @@ class _Signals(NamedTuple):
     errors: jax.Array  # [I, E, 4 steps, p]  the output errors at those stages
 
 
-def _steps(A, B, K0, X0, w, dt):
+def _steps(step_map, X0, w):
     """The state at every RK4 step of the flight, ``[I, E, steps, n]``, and at its end ``[E, n]``.
 
-    ``X0 [E, n]``, ``w [I, E, steps, 3m]`` (the exploration at each step's three stage
-    times). The recurrence X_{k+1} = Φ X_k + Γ w_k is the only sequential part of a
-    collection; it runs for all episodes at once.
+    ``step_map [n, n+3m]`` (of :func:`_rk4_maps`), ``X0 [E, n]``, ``w [I, E, steps, 3m]``
+    (the exploration at each step's three stage times). The recurrence
+    X_{k+1} = Φ X_k + Γ w_k is the only sequential part of a collection; it runs for all
+    episodes at once.
     """
-    n = A.shape[-1]
-    step_map = _rk4_maps(A, B, K0, dt)[0]
+    n = X0.shape[-1]
     Phi_t, Gam_t = step_map[:, :n].T, step_map[:, n:].T
     forcing = jnp.swapaxes(w @ Gam_t, 1, 2)  # [I, steps, E, n]
 
@@ -178,7 +178,7 @@ def _steps(A, B, K0, X0, w, dt):
     return jnp.swapaxes(Xk, 1, 2), X_last
 
 
-def _steps_by_convolution(A, B, K0, X0, w, dt):
+def _steps_by_convolution(step_map, X0, w):
     """:func:`_steps` by the convolution sum, for a small plant: X_{i,k} = Φ^k X_i + Σ_{j<k} Φ^{k-1-j} Γ w_{i,j}.
 
     Within an interval every step state is a linear image of the interval's first state
@@ -188,15 +188,14 @@ def _steps_by_convolution(A, B, K0, X0, w, dt):
     for a plant of a few states (a decoupled block), where the steps' sequential loop is
     what the collection's time went into.
     """
-    n = A.shape[-1]
+    n = X0.shape[-1]
     intervals, E, steps, width = w.shape
-    step_map = _rk4_maps(A, B, K0, dt)[0]
     Phi, Gam = step_map[:, :n], step_map[:, n:]
 
     def power(P, _):
         return Phi @ P, P
 
-    P_last, powers = jax.lax.scan(power, jnp.eye(n, dtype=A.dtype), None, length=steps)  # Φ^0 .. Φ^{S-1}; Φ^S
+    P_last, powers = jax.lax.scan(power, jnp.eye(n, dtype=X0.dtype), None, length=steps)  # Φ^0 .. Φ^{S-1}; Φ^S
     from_start = jnp.swapaxes(powers, -1, -2)  # [S, n, n]: X_i -> X_{i,k}
     forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [S, 3m, n]: Φ^d Γ, transposed
     lag = np.arange(steps)[None, :] - 1 - np.arange(steps)[:, None]  # [j, k] -> k - 1 - j
@@ -213,18 +212,21 @@ def _steps_by_convolution(A, B, K0, X0, w, dt):
     return Xk, X_last
 
 
-def _measured_signals(A, B, C, K0, Xk, X_last, w, dt):
-    """:class:`_Signals` from the step states ``Xk [I, E, steps, n]``: the stage states and inputs
-    of every step follow from (X_k, w_k) by one matrix product (the maps of :func:`_rk4_maps`)."""
+def _flown(A, B, C, K0, X0, w, dt, by_convolution: bool):
+    """:class:`_Signals` of a flight and its largest |X|: the steps (:func:`_steps`, or for a small
+    plant :func:`_steps_by_convolution`), then the stage states and inputs of every step from
+    (X_k, w_k) by one matrix product, both with the maps of :func:`_rk4_maps`."""
     n, m = B.shape
+    step_map, stage_map = _rk4_maps(A, B, K0, dt)
+    Xk, X_last = (_steps_by_convolution if by_convolution else _steps)(step_map, X0, w)
     intervals, E, steps = Xk.shape[:3]
-    stage_map = _rk4_maps(A, B, K0, dt)[1]
     Sx_t, Sw_t = stage_map[: 4 * n, :n].T, stage_map[: 4 * n, n:].T  # z -> stage states
     Ux_t, Uw_t = stage_map[4 * n :, :n].T, stage_map[4 * n :, n:].T  # z -> stage inputs
     X_start = Xk[:, :, 0]
     stages = (Xk @ Sx_t + w @ Sw_t).reshape(intervals, E, 4 * steps, n)
     inputs = (Xk @ Ux_t + w @ Uw_t).reshape(intervals, E, 4 * steps, m)
-    return _Signals(X_start, jnp.concatenate([X_start[1:], X_last[None]]), stages, inputs, stages @ C.T)
+    peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
+    return _Signals(X_start, jnp.concatenate([X_start[1:], X_last[None]]), stages, inputs, stages @ C.T), peak
 
 
 def _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled):
@@ -236,11 +238,9 @@ def _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled):
     stages from its own small RK4 maps, blocks of one shape as one vectorised flight. The
     same signals to roundoff, without the products with the model's zeros across blocks.
     """
-    n, m = B.shape
+    m = B.shape[1]
     if not decoupled:
-        Xk, X_last = _steps(A, B, K0, X0, w, dt)
-        whole = _measured_signals(A, B, C, K0, Xk, X_last, w, dt)
-        peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
+        whole, peak = _flown(A, B, C, K0, X0, w, dt, by_convolution=False)
         if blocks is None:
             return [whole], peak
         return [
@@ -252,11 +252,7 @@ def _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled):
             for b in blocks
         ], peak
 
-    def one_block(A_b, B_b, C_b, K0_b, X0_b, w_b):
-        Xk, X_last = _steps_by_convolution(A_b, B_b, K0_b, X0_b, w_b, dt)
-        peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
-        return _measured_signals(A_b, B_b, C_b, K0_b, Xk, X_last, w_b, dt), peak
-
+    one_block = partial(_flown, dt=dt, by_convolution=True)
     signals, peak = [None] * len(blocks), 0.0
     shapes = [(len(b.states), len(b.inputs), len(b.outputs)) for b in blocks]
     for shape in dict.fromkeys(shapes):  # blocks of one shape: one vectorised simulation
