@@ -108,16 +108,17 @@ def problem_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, it
     return {"collection": float(collection), "learning": float(learning), "total": float(collection + learning)}
 
 
-def decoupled_collection_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, gammas: int = 1) -> float:
-    """FLOPs of one block's data flown apart (rollout's ``decoupled``), by the leading terms, per row (interval).
+def decoupled_collection_flops(n: int, m: int, rows: int, steps_per_interval: int, gammas: int = 1, intervals: int = 13):
+    """FLOPs of one block's noise-free data flown apart (rollout's ``decoupled``), by the leading terms, per row.
 
-    The boundary recurrence and the forcing of the interval's end 2n² + 6Smn, the step states
-    by the convolution sum 2Sn² + 6S²mn, the stage states, inputs and errors
-    8S(n+m)(n+3m) + 8Spn, and per γ the accumulators 4S(2n² + 2nm + 2pn + n) (S steps).
+    Per interval (a row) of S steps: the forcing of the interval's end 6Smn, the boundaries by
+    the convolution with the powers of Φ^S 2n² + I n² (I intervals), the step states by the
+    convolution sum 2Sn² + 6S²mn; per γ the steps' weighted outer products 2S d² (d = n + 3m)
+    and their map to the integrals 2 d² (n+m)², and the cost 2n² (Ic = ⟨CᵀQC, Ixx⟩).
     """
-    S = steps_per_interval
-    per_row = 2 * n * n + 6 * S * m * n + 2 * S * n * n + 6 * S * S * m * n + 8 * S * (n + m) * (n + 3 * m) + 8 * S * p * n
-    return float(rows * (per_row + gammas * 4 * S * (2 * n * n + 2 * n * m + 2 * p * n + n)))
+    S, d = steps_per_interval, n + 3 * m
+    per_row = 6 * S * m * n + 2 * n * n + intervals * n * n + 2 * S * n * n + 6 * S * S * m * n
+    return float(rows * (per_row + gammas * (2 * S * d * d + 2 * d * d * (n + m) ** 2 + 2 * n * n)))
 
 
 def print_json(result: dict) -> None:

@@ -70,9 +70,16 @@ def run_chunk(params, gamma, key, structure, learn_batch=1):
         result = blocks.learn_blocks(data, TRACKING_BLOCKS, R, K0, batch_size=learn_batch)
     else:
         result = learner.learn(data, R, K0, batch_size=learn_batch)
+    return _at_the_gamma(params, result.K, result.status, result.stats.iterations)
+
+
+@jax.jit
+def _at_the_gamma(params, K, status, iterations):
+    """The chunk's results at its one γ and the stability check of A + B K_f, one compiled call (run
+    eagerly, building A and B alone cost a fifth of a problem's time)."""
     A, B, _ = rotorcraft.matrices(params)
-    margin = oracle.closed_loop_abscissa(A, B, result.K[..., 0, :, :N_STATE])
-    return result.K[..., 0, :, :], result.status[..., 0], result.stats.iterations[..., 0], margin
+    margin = oracle.closed_loop_abscissa(A, B, K[..., 0, :, :N_STATE])
+    return K[..., 0, :, :], status[..., 0], iterations[..., 0], margin
 
 
 def run_all(params, gamma, data_key, chunk_draws, devices, structure, timings=None, learn_batch=1):
@@ -212,7 +219,7 @@ def learner_flops(structure, iterations):
     sizes = [len(block.states) for block in TRACKING_BLOCKS]
     return {
         "collection": sum(
-            _common.decoupled_collection_flops(n, 1, 1, settings.rows, settings.steps_per_interval) for n in sizes
+            _common.decoupled_collection_flops(n, 1, settings.rows, settings.steps_per_interval) for n in sizes
         ),
         "learning": sum(
             _common.problem_flops(n, 1, 1, settings.rows, settings.steps_per_interval, iterations)["learning"] for n in sizes

@@ -18,7 +18,9 @@ runs step by step, for all episodes of a problem at once; the stage states and i
 the whole flight, and their weighted sums, are then a few matrix products. A plant whose
 model does not couple its blocks (the rotorcraft's four channels) is flown block by
 block (``decoupled``): each block's steps by the convolution sum with the powers of its
-own small Φ, so that no step runs in sequence but the intervals' boundaries.
+own small Φ, so that no step runs in sequence, and, without measurement noise, its
+integrals from the quadratic forms of the steps' (X_k, w_k) rather than from the four
+stages of each step (:func:`_accumulated_by_steps`, the same sums to roundoff).
 
 Exploration: either the built-in sum of sinusoids (:class:`rfjax.data.Sinusoids`: each
 input channel gets ν_j(t) = a_j Σ_k sin(ω_jk t + φ_jk), its tones drawn per episode from
@@ -146,6 +148,41 @@ def _accumulated(weights, stages, inputs, errors, Q):
     return int_xx, int_xu, jnp.einsum("gk,iek->gie", weights, cost)
 
 
+def _accumulated_by_steps(gamma, h, stage_map, Xk, w, C, Q):
+    """:func:`_accumulated` of a noise-free flight, from its step states alone: Ixx, Ixu, Ic ``[G, I, E, ...]``.
+
+    Every stage state and input of step k is a linear image M_s z_k of z_k = [X_k, w_k]
+    (``stage_map``), and the weight of stage s of step k is e^{-γ k h} c_s(γ), with
+    c_s(γ) = h/6 · (1, 2, 2, 1)_s · e^{-γ τ_s h}. So an interval's integrals are
+    Σ_s c_s M_s (Σ_k e^{-γ k h} z_k z_kᵀ) M_sᵀ: one weighted sum of the steps' outer products
+    (S terms, not the 4S of the stages), then a fixed map of it; and Ic = ⟨CᵀQC, Ixx⟩ since
+    e = C X. The same integrals to roundoff without forming the stages. Noise on the
+    stages (which are then not M_s z_k) needs :func:`_accumulated`.
+    """
+    n = Xk.shape[-1]
+    m = stage_map.shape[0] // 4 - n
+    steps = Xk.shape[2]
+    decay = jnp.exp(-gamma[:, None] * h * jnp.arange(steps))  # [G, S]
+    per_stage = (h / 6.0) * jnp.asarray(_STAGE_WEIGHT) * jnp.exp(-gamma[:, None] * h * jnp.asarray(_STAGE_TIME))
+    z = jnp.concatenate([Xk, w], axis=-1)  # [I, E, S, d]
+    Z = jnp.einsum("gk,ieka,iekb->gieab", decay, z, z)  # [G, I, E, d, d]
+    M = jnp.concatenate([stage_map[: 4 * n].reshape(4, n, -1), stage_map[4 * n :].reshape(4, m, -1)], axis=1)
+    operator = jnp.einsum("gs,spa,sqb->gpqab", per_stage, M, M)  # [G, n+m, n+m, d, d]
+    both = jnp.einsum("gieab,gpqab->giepq", Z, operator)  # [G, I, E, n+m, n+m]: the integrals of [X; u][X; u]ᵀ
+    int_xx = both[..., :n, :n]
+    return vech(int_xx), both[..., :n, n:], jnp.einsum("giepq,pq->gie", int_xx, C.T @ Q @ C)
+
+
+class _Integrals(NamedTuple):
+    """What one block (or the whole plant) records per interval: eq. (28)'s quantities before the rows are laid out."""
+
+    X_start: jax.Array  # [I, E, n]
+    X_end: jax.Array  # [I, E, n]
+    int_xx: jax.Array  # [G, I, E, n(n+1)/2]
+    int_xu: jax.Array  # [G, I, E, n, m]
+    int_cost: jax.Array  # [G, I, E]
+
+
 class _Signals(NamedTuple):
     """What is measured of one block (or the whole plant) in a flight of I intervals and E episodes."""
 
@@ -178,97 +215,125 @@ def _steps(step_map, X0, w):
     return jnp.swapaxes(Xk, 1, 2), X_last
 
 
+def _powers(M, count: int):
+    """M⁰ … M^{count-1} ``[count, n, n]`` and M^count, by doubling: ⌈log₂ count⌉ batched products, none in sequence."""
+    powers, top = jnp.eye(M.shape[-1], dtype=M.dtype)[None], M  # top = M^len(powers)
+    while powers.shape[0] < count:
+        powers, top = jnp.concatenate([powers, top @ powers]), top @ top
+    return powers[:count], powers[count - 1] @ M
+
+
+def _lower_toeplitz(powers, count: int):
+    """``[count, count, r, c]`` with entry [k, j] = powers[k-1-j] for j < k and 0 otherwise: the kernel of
+    x_k = Σ_{j<k} M^{k-1-j} f_j (``powers [count, r, c]``)."""
+    lag = np.arange(count)[:, None] - 1 - np.arange(count)[None, :]
+    return jnp.where((lag >= 0)[:, :, None, None], powers[np.maximum(lag, 0)], 0.0)
+
+
 def _steps_by_convolution(step_map, X0, w):
     """:func:`_steps` by the convolution sum, for a small plant: X_{i,k} = Φ^k X_i + Σ_{j<k} Φ^{k-1-j} Γ w_{i,j}.
 
     Within an interval every step state is a linear image of the interval's first state
     and its exploration samples, so all of them are two matrix products with the powers
-    of Φ (a block-Toeplitz matrix of S·3m by S·n); only the interval boundaries run in
-    sequence. The same states to roundoff. Its cost grows with (S n)², so it pays only
-    for a plant of a few states (a decoupled block), where the steps' sequential loop is
-    what the collection's time went into.
+    of Φ (a block-Toeplitz matrix of S·3m by S·n). The interval boundaries
+    X_{i+1} = Φ^S X_i + F_i follow the same way from the powers of Φ^S, and the powers come
+    by doubling, so nothing runs step after step (on CPU each step of a loop costs more than
+    its small product). The same states to roundoff. Its cost grows with (S n)², so it pays
+    only for a plant of a few states (a decoupled block).
     """
     n = X0.shape[-1]
     intervals, E, steps, width = w.shape
     Phi, Gam = step_map[:, :n], step_map[:, n:]
-
-    def power(P, _):
-        return Phi @ P, P
-
-    P_last, powers = jax.lax.scan(power, jnp.eye(n, dtype=X0.dtype), None, length=steps)  # Φ^0 .. Φ^{S-1}; Φ^S
-    from_start = jnp.swapaxes(powers, -1, -2)  # [S, n, n]: X_i -> X_{i,k}
+    powers, Phi_interval = _powers(Phi, steps)  # Φ^0 .. Φ^{S-1}; Φ^S
     forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [S, 3m, n]: Φ^d Γ, transposed
-    lag = np.arange(steps)[None, :] - 1 - np.arange(steps)[:, None]  # [j, k] -> k - 1 - j
-    toeplitz = jnp.where((lag >= 0)[:, :, None, None], forced[np.maximum(lag, 0)], 0.0)  # [S_j, S_k, 3m, n]
-    toeplitz = jnp.swapaxes(toeplitz, 1, 2).reshape(steps * width, steps * n)
+    toeplitz = jnp.transpose(_lower_toeplitz(forced, steps), (1, 2, 0, 3)).reshape(steps * width, steps * n)  # [j·, k·]
     to_end = forced[::-1].reshape(steps * width, n)  # w_{i,j} -> X_{i+1}: Φ^{S-1-j} Γ
     W = w.reshape(intervals, E, steps * width)
+    boundary_powers, _ = _powers(Phi_interval, intervals + 1)  # (Φ^S)^0 .. (Φ^S)^I
+    X_boundary = jnp.einsum("ex,iyx->iey", X0, boundary_powers) + jnp.einsum(
+        "jex,ijyx->iey", W @ to_end, _lower_toeplitz(boundary_powers, intervals + 1)[:, :intervals]
+    )  # [I+1, E, n]: X_i = (Φ^S)^i X_0 + Σ_{j<i} (Φ^S)^{i-1-j} F_j
+    X_start = X_boundary[:-1]
+    Xk = jnp.einsum("iex,kyx->ieky", X_start, powers) + (W @ toeplitz).reshape(intervals, E, steps, n)
+    return Xk, X_boundary[-1]
 
-    def boundary(X, F):
-        return X @ P_last.T + F, X
 
-    X_last, X_start = jax.lax.scan(boundary, X0, W @ to_end)  # [I, E, n]
-    Xk = jnp.einsum("iex,kxy->ieky", X_start, from_start) + (W @ toeplitz).reshape(intervals, E, steps, n)
-    return Xk, X_last
+def _flight(A, B, K0, X0, w, dt, by_convolution: bool):
+    """The steps of a flight (:func:`_steps`, or for a small plant :func:`_steps_by_convolution`):
+    ``Xk [I, E, S, n]``, each interval's first and last state ``[I, E, n]``, the stage map of
+    :func:`_rk4_maps` and the largest |X|."""
+    step_map, stage_map = _rk4_maps(A, B, K0, dt)
+    Xk, X_last = (_steps_by_convolution if by_convolution else _steps)(step_map, X0, w)
+    X_start = Xk[:, :, 0]
+    peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
+    return Xk, X_start, jnp.concatenate([X_start[1:], X_last[None]]), stage_map, peak
 
 
 def _flown(A, B, C, K0, X0, w, dt, by_convolution: bool):
-    """:class:`_Signals` of a flight and its largest |X|: the steps (:func:`_steps`, or for a small
-    plant :func:`_steps_by_convolution`), then the stage states and inputs of every step from
-    (X_k, w_k) by one matrix product, both with the maps of :func:`_rk4_maps`."""
+    """:class:`_Signals` of a flight and its largest |X|: the steps (:func:`_flight`), then the stage
+    states and inputs of every step from (X_k, w_k) by one matrix product with the stage map."""
     n, m = B.shape
-    step_map, stage_map = _rk4_maps(A, B, K0, dt)
-    Xk, X_last = (_steps_by_convolution if by_convolution else _steps)(step_map, X0, w)
+    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, by_convolution)
     intervals, E, steps = Xk.shape[:3]
     Sx_t, Sw_t = stage_map[: 4 * n, :n].T, stage_map[: 4 * n, n:].T  # z -> stage states
     Ux_t, Uw_t = stage_map[4 * n :, :n].T, stage_map[4 * n :, n:].T  # z -> stage inputs
-    X_start = Xk[:, :, 0]
     stages = (Xk @ Sx_t + w @ Sw_t).reshape(intervals, E, 4 * steps, n)
     inputs = (Xk @ Ux_t + w @ Uw_t).reshape(intervals, E, 4 * steps, m)
-    peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
-    return _Signals(X_start, jnp.concatenate([X_start[1:], X_last[None]]), stages, inputs, stages @ C.T), peak
+    return _Signals(X_start, X_end, stages, inputs, stages @ C.T), peak
 
 
-def _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled):
-    """Each block's :class:`_Signals` (without blocks, the whole plant's), and the largest |X| of the flight.
+def _integrated(A, B, C, Q, K0, X0, w, dt, gamma):
+    """The :class:`_Integrals` of a small plant's noise-free flight (:func:`_accumulated_by_steps`) and its largest |X|."""
+    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, by_convolution=True)
+    return _Integrals(X_start, X_end, *_accumulated_by_steps(gamma, dt, stage_map, Xk, w, C, Q)), peak
 
-    Without ``decoupled`` the whole plant is flown and each block's signals are read off the
-    whole flight's. With it (A, B, C and K0 known not to couple the blocks) each block is
-    flown on its own part of the model: its steps by :func:`_steps_by_convolution`, its
-    stages from its own small RK4 maps, blocks of one shape as one vectorised flight. The
-    same signals to roundoff, without the products with the model's zeros across blocks.
-    """
+
+def _by_block(fn, A, B, C, Q, K0, X0, w, blocks):
+    """``fn(A, B, C, Q, K0, X0, w)`` of each block's own part of the model, blocks of one shape as
+    one vectorised call: the per-block outputs, and the largest of the peaks ``fn`` returns."""
     m = B.shape[1]
-    if not decoupled:
-        whole, peak = _flown(A, B, C, K0, X0, w, dt, by_convolution=False)
-        if blocks is None:
-            return [whole], peak
-        return [
-            _Signals(
-                *(x[..., np.asarray(b.states)] for x in whole[:3]),
-                whole.inputs[..., np.asarray(b.inputs)],
-                whole.errors[..., np.asarray(b.outputs)],
-            )
-            for b in blocks
-        ], peak
-
-    one_block = partial(_flown, dt=dt, by_convolution=True)
-    signals, peak = [None] * len(blocks), 0.0
+    outputs, peak = [None] * len(blocks), 0.0
     shapes = [(len(b.states), len(b.inputs), len(b.outputs)) for b in blocks]
-    for shape in dict.fromkeys(shapes):  # blocks of one shape: one vectorised simulation
+    for shape in dict.fromkeys(shapes):
         members = [k for k, sh in enumerate(shapes) if sh == shape]
         s = np.array([blocks[k].states for k in members])
         u = np.array([blocks[k].inputs for k in members])
         o = np.array([blocks[k].outputs for k in members])
         w_cols = np.concatenate([u, m + u, 2 * m + u], axis=1)
-        group, group_peak = jax.vmap(one_block)(
+        group, group_peak = jax.vmap(fn)(
             A[s[:, :, None], s[:, None, :]], B[s[:, :, None], u[:, None, :]], C[o[:, :, None], s[:, None, :]],
-            K0[u[:, :, None], s[:, None, :]], jnp.moveaxis(X0[:, s], 1, 0), jnp.moveaxis(w[..., w_cols], -2, 0),
+            Q[o[:, :, None], o[:, None, :]], K0[u[:, :, None], s[:, None, :]], jnp.moveaxis(X0[:, s], 1, 0),
+            jnp.moveaxis(w[..., w_cols], -2, 0),
         )  # fmt: skip
         for j, k in enumerate(members):
-            signals[k] = jax.tree.map(lambda x, j=j: x[j], group)
+            outputs[k] = jax.tree.map(lambda x, j=j: x[j], group)
         peak = jnp.maximum(peak, jnp.max(group_peak))
-    return signals, peak
+    return outputs, peak
+
+
+def _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled):
+    """Each block's :class:`_Signals` (without blocks, the whole plant's), and the largest |X| of the flight.
+
+    Without ``decoupled`` the whole plant is flown and each block's signals are read off the
+    whole flight's. With it (A, B, C and K0 known not to couple the blocks) each block is
+    flown on its own part of the model (:func:`_by_block`): its steps by
+    :func:`_steps_by_convolution`, its stages from its own small RK4 maps. The same signals
+    to roundoff, without the products with the model's zeros across blocks.
+    """
+    if decoupled:
+        flown = partial(_flown, dt=dt, by_convolution=True)
+        return _by_block(lambda A, B, C, Q, K0, X0, w: flown(A, B, C, K0, X0, w), A, B, C, Q, K0, X0, w, blocks)
+    whole, peak = _flown(A, B, C, K0, X0, w, dt, by_convolution=False)
+    if blocks is None:
+        return [whole], peak
+    return [
+        _Signals(
+            *(x[..., np.asarray(b.states)] for x in whole[:3]),
+            whole.inputs[..., np.asarray(b.inputs)],
+            whole.errors[..., np.asarray(b.outputs)],
+        )
+        for b in blocks
+    ], peak
 
 
 def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
@@ -308,44 +373,69 @@ def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
     return out
 
 
+def _drawn_exploration(key, noise_scale, *, episodes: int, m: int, exploration, dtype):
+    """Episode e's built-in exploration, drawn from ``fold_in(key, e)`` (fields ``[E, m, tones]``); None for a
+    user's signal."""
+    if not isinstance(exploration, Sinusoids):
+        return None
+    keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(episodes))
+    return jax.vmap(lambda k: sinusoids(k, m, noise_scale, exploration.tones, dtype, exploration))(keys)
+
+
+def _noise_key(key):
+    """The measurement noise's key: one of its own, folded apart from the exploration's."""
+    return jax.random.fold_in(jax.random.fold_in(key, 0), 1 << 20)
+
+
 def _episodes(
-    A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps: int, intervals: int, exploration, blocks, decoupled
+    A, B, C, Q, K0, X0, gamma, nu, noise_key, dt, noise, steps: int, intervals: int, exploration, blocks, decoupled
 ):
-    """All E episodes of one problem (``X0 [E, n]``, ``keys [E]``); fields ``[G, E*intervals, ...]``.
+    """All E episodes of one problem (``X0 [E, n]``, ``nu`` of :func:`_drawn_exploration`); fields
+    ``[G, E*intervals, ...]``.
 
     The flight (:func:`_block_signals`), then the accumulators of the whole flight by
-    batched products over the stages: a few large operations, not a few dozen small ones
-    per interval. With ``blocks`` (a tuple of :class:`~rfjax.data.Block`), each block's
-    data are recorded from its own signals: a tuple of BellmanData, one per block.
+    batched products over the stages (:func:`_accumulated`): a few large operations, not a
+    few dozen small ones per interval; a decoupled flight without noise is integrated block
+    by block from its steps (:func:`_integrated`). With ``blocks`` (a tuple of
+    :class:`~rfjax.data.Block`), each block's data are recorded from its own signals: a
+    tuple of BellmanData, one per block.
     """
     n, m = B.shape
     E = X0.shape[0]
-    weights = _stage_weights(gamma, dt, steps)  # [G, 4 steps]
     T = steps * dt
-    if isinstance(exploration, Sinusoids):
-        spec = exploration
-        nu = jax.vmap(lambda k: sinusoids(k, m, noise_scale, spec.tones, A.dtype, spec))(keys)  # fields [E, m, F]
+    if nu is not None:
         samples = _exploration_samples(nu, T, dt, steps, intervals)
     else:
         samples = _signal_samples(exploration, T, dt, steps, intervals, E, A.dtype)
     w = jnp.concatenate([samples[:, :, 0:-1:2], samples[:, :, 1::2], samples[:, :, 2::2]], axis=-1)  # [I, E, steps, 3m]
-    signals, peak = _block_signals(A, B, C, K0, X0, w, dt, blocks, decoupled)
-    if noise is not None:
-        # A key of its own, folded apart from the exploration's.
-        signals = _with_noise(signals, blocks, noise, jax.random.fold_in(keys[0], 1 << 20), n, m, C.shape[0])
+    if decoupled and noise is None:
+        integrals, peak = _by_block(partial(_integrated, dt=dt, gamma=gamma), A, B, C, Q, K0, X0, w, blocks)
+    else:
+        signals, peak = _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled)
+        if noise is not None:
+            signals = _with_noise(signals, blocks, noise, noise_key, n, m, C.shape[0])
+        weights = _stage_weights(gamma, dt, steps)  # [G, 4 steps]
+        weights_of_block = [Q] if blocks is None else [Q[np.ix_(b.outputs, b.outputs)] for b in blocks]
+        integrals = [
+            _Integrals(s.X_start, s.X_end, *_accumulated(weights, s.stages, s.inputs, s.errors, Q_b))
+            for s, Q_b in zip(signals, weights_of_block)
+        ]
     discount = jnp.exp(-gamma * T)[:, None, None, None]
 
     def rows(x):  # [G, I, E, ...] -> [G, E*I, ...], episode-major
         x = jnp.swapaxes(x, 1, 2)
         return x.reshape(x.shape[:1] + (-1,) + x.shape[3:])
 
-    weights_of_block = [Q] if blocks is None else [Q[np.ix_(b.outputs, b.outputs)] for b in blocks]
     data = []
-    for signal, Q_b in zip(signals, weights_of_block):
-        int_xx, int_xu, int_cost = _accumulated(weights, signal.stages, signal.inputs, signal.errors, Q_b)
-        delta = discount * vech_outer(signal.X_end)[None] - vech_outer(signal.X_start)[None]  # [G, I, E, nv]
-        data.append(BellmanData(rows(delta), rows(int_xx), rows(int_xu), rows(int_cost), gamma, peak))
+    for record in integrals:
+        delta = discount * vech_outer(record.X_end)[None] - vech_outer(record.X_start)[None]  # [G, I, E, nv]
+        data.append(BellmanData(rows(delta), rows(record.int_xx), rows(record.int_xu), rows(record.int_cost), gamma, peak))
     return data[0] if blocks is None else tuple(data)
+
+
+def _check_decoupled(blocks, decoupled: bool) -> None:
+    if decoupled and blocks is None:
+        raise ValueError("decoupled: simulating blocks apart needs blocks")
 
 
 _STATIC = ("steps_per_interval", "intervals", "exploration", "blocks", "decoupled")
@@ -374,11 +464,10 @@ def collect(
     own plant; the same data to roundoff, cheaper. With a plant that does couple them
     the data would not be its flight: leave it False unless the model says so.
     """
-    if decoupled and blocks is None:
-        raise ValueError("decoupled: simulating blocks apart needs blocks")
-    keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(X0.shape[0]))
+    _check_decoupled(blocks, decoupled)
+    nu = _drawn_exploration(key, noise_scale, episodes=X0.shape[0], m=B.shape[1], exploration=exploration, dtype=A.dtype)
     return _episodes(
-        A, B, C, Q, K0, X0, gamma, keys, dt, noise_scale, noise, steps_per_interval, intervals, exploration, blocks,
+        A, B, C, Q, K0, X0, gamma, nu, _noise_key(key), dt, noise, steps_per_interval, intervals, exploration, blocks,
         decoupled,
     )  # fmt: skip
 
@@ -393,14 +482,19 @@ def collect_batch(
     One compiled call integrates every problem (all agents, draws and discount factors),
     one problem after another; outputs have the leading axis in front of BellmanData's shapes.
     """
+    _check_decoupled(blocks, decoupled)
+    # The explorations of every problem in one vectorised draw (on CPU the generator's loop costs
+    # per call, not per number); the same numbers as one problem's own draw in collect.
+    draw = partial(_drawn_exploration, episodes=X0.shape[1], m=B.shape[-1], exploration=exploration, dtype=A.dtype)
+    nu = jax.vmap(draw)(key, noise_scale)
     one = partial(
-        collect.__wrapped__, steps_per_interval=steps_per_interval, intervals=intervals, exploration=exploration,
-        blocks=blocks, decoupled=decoupled,
+        _episodes, steps=steps_per_interval, intervals=intervals, exploration=exploration, blocks=blocks,
+        decoupled=decoupled,
     )  # fmt: skip
     # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
     # CPU each keeps its working set in cache, which is faster (bench/README.md); for the
-    # channels' data (4 episodes, blocks), vmapped batches of 16 or 128 were no faster.
-    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise))
+    # channels' data (4 episodes, blocks), vmapped batches of 4 to 250 were no faster.
+    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, nu, jax.vmap(_noise_key)(key), dt, noise))
 
 
 def collect_problems(

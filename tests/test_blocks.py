@@ -120,9 +120,11 @@ def test_one_flight_determines_every_channel_when_the_leader_moves_on_every_axis
 
 def test_blocks_flown_apart_record_the_data_of_the_whole_flight():
     # A plant known not to couple its blocks is flown block by block (decoupled): each block's
-    # steps by the convolution sum with the powers of its own Φ. Its data must be the whole
-    # plant's flight, recorded block by block, to roundoff: blocks out of order, of three
-    # sizes, one with two inputs, one unstable, a block-structured K0, with and without noise.
+    # steps by the convolution sum with the powers of its own Φ (taken by doubling), and without
+    # noise its integrals from the steps' quadratic forms rather than from the RK4 stages. Its
+    # data must be the whole plant's flight, recorded block by block from the stages, to
+    # roundoff: blocks out of order, of three sizes, one with two inputs, one unstable, a
+    # block-structured K0, two γ, with and without noise.
     rng = np.random.default_rng(7)
     A, B, blocks = _permuted(*_block_plant(rng, (3, 2, 3, 2), (1, 1, 2, 1)), rng)
     s = np.asarray(blocks[0].states)

@@ -88,6 +88,16 @@ def test_quadrature_matches_independent_integration():
             X = X_end
 
 
+def test_powers_by_doubling_match_repeated_products():
+    # A block flown apart takes the powers of its Φ and of Φ^S by doubling: for any count, not only 2^k.
+    M = np.random.default_rng(4).normal(size=(5, 5)) / 2.0
+    for count in (1, 2, 3, 8, 13, 20):
+        powers, top = rollout._powers(jnp.asarray(M), count)
+        expected = [np.linalg.matrix_power(M, k) for k in range(count + 1)]
+        np.testing.assert_allclose(powers, expected[:count], rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(top, expected[count], rtol=1e-12, atol=1e-13)
+
+
 def test_gamma_vector_shares_one_trajectory():
     A, B, C, Q, K0 = plant(2)
     together, _ = run(A, B, C, Q, K0, [0.2, 1.0])

@@ -148,15 +148,21 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
 
     ``k_params, k_data`` are the sweep's :func:`sweep_keys`; ``gammas [G]``, ``Q [4, 4]``, ``R [4, 4]``
     and the numbers are traced (a new grid of the same length does not recompile); the
-    shapes and caps come from ``shape``. Learning is :func:`learn_draw`.
+    shapes and caps come from ``shape``. Learning is :func:`learn_draw`; what is recorded of it
+    comes in three parts (:data:`PARTS`), which the sweep's step compiles apart.
     """
-    params, config, system, data, learned = learn_draw(
-        draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, shape=shape
-    )
-    A, B, C = matrices(params)
-    blocks = TRACKING_BLOCKS if shape.learner == "channels" else None
+    learned = learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, shape=shape)
+    fields = {}
+    for part in PARTS:
+        fields.update(part(draw, learned, k_data, gammas, Q, R, noise_scale, tol, gamma_max, shape=shape))
+    return DrawResults(**fields)
 
-    # Per (follower, γ): the model-based oracle and both closed loops.
+
+def _oracle_fields(draw, learned_draw: LearnedDraw, k_data, gammas, Q, R, noise_scale, tol, gamma_max, *, shape) -> dict:
+    """The learner's own figures and the model-based oracle's, per (follower, γ): both closed loops, the gain
+    error, the bias, γ_c and the bound of eq. (20)."""
+    params, config, _, _, learned = learned_draw
+    A, B, C = matrices(params)
     Ab, Bb, Cb = A[:, None], B[:, None], C[:, None]
     # Channel by channel (rfjax.channels; the sweep's weights are diagonal): oracle.tracking_lqr's gain to
     # roundoff (K_s 1.4e-14, D 2.3e-13 relative on 50 followers at 4 γ) at a third of its cost.
@@ -170,7 +176,7 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
         value = jnp.linalg.norm(oracle.tracking_bias(Ab, Bb, Cb, K_f, K_s) @ leader, axis=-1)
         return jnp.where(abscissa < 0, value, jnp.nan)
 
-    return DrawResults(
+    return dict(
         config=config,
         params=params.stack(),
         # γ_c of the lateral channels, which decide it (rfjax.channels, α(γ) from the Hamiltonian): the
@@ -187,9 +193,16 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
         rank=learned.stats.rank,
         cond=learned.stats.cond,
         error_estimate=learned.stats.error_estimate,
-        **_certificate_fields(data, learned, gammas, blocks, R),
-        **_regulator_fields(draw, k_data, params, system, Q, R, noise_scale, tol, shape),
     )
+
+
+def _certificate_part(draw, learned_draw: LearnedDraw, k_data, gammas, Q, R, noise_scale, tol, gamma_max, *, shape):
+    blocks = TRACKING_BLOCKS if shape.learner == "channels" else None
+    return _certificate_fields(learned_draw.data, learned_draw.learned, gammas, blocks, R)
+
+
+def _regulator_part(draw, learned_draw: LearnedDraw, k_data, gammas, Q, R, noise_scale, tol, gamma_max, *, shape):
+    return _regulator_fields(draw, k_data, learned_draw.params, learned_draw.system, Q, R, noise_scale, tol, shape)
 
 
 def _certificate_fields(data, learned, gammas, blocks, R) -> dict:
@@ -288,33 +301,69 @@ def _regulator_fields(draw, k_data, params, system, Q, R, noise_scale, tol, shap
     )
 
 
+# What a draw records of its learned gains, part by part: each a function of (draw, LearnedDraw, k_data,
+# gammas, Q, R, noise_scale, tol, gamma_max; shape) returning DrawResults fields. The step compiles
+# learn_draw and each part as programs of their own: the compiler's peak memory is then the largest
+# program's, not the whole draw's (2.3 GB for the default study when it was one program).
+PARTS = (_oracle_fields, _certificate_part, _regulator_part)
+_LEARN_SHARED = 8  # learn_draw's arguments after the draw: k_params, k_data, gammas, Q, R, dt, noise_scale, tol
+
+
+class _Step(NamedTuple):
+    """The compiled programs of :func:`step_function`'s ``f``: learn, then each of :data:`PARTS`."""
+
+    learn: object
+    parts: tuple
+
+    def __call__(self, draws, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max):
+        learned = self.learn(draws, k_params, k_data, gammas, Q, R, dt, noise_scale, tol)
+        fields = {}
+        for part in self.parts:
+            fields.update(part(draws, learned, k_data, gammas, Q, R, noise_scale, tol, gamma_max))
+        return DrawResults(**fields)
+
+
 @functools.cache
 def step_function(shape: Shape, devices: tuple):
-    """Jitted ``f(draws [k], k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max) -> DrawResults [k]``.
+    """The sweep's step ``f(draws [k], k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max)``.
 
-    One call computes one draw per device: ``k = len(devices)``, and the draw axis is
-    sharded over them. The shape is fixed, so no chunk size, resume or padding ever
-    recompiles it, and every draw goes through the same compiled code. On each device a
-    ``lax.map`` runs its draw, so decompositions are never batched across draws
-    (DESIGN §6). Returns ``(f, mesh)``.
+    ``f`` returns the :class:`DrawResults` ``[k]`` of the draws. One call computes one draw
+    per device: ``k = len(devices)``, and the draw axis is sharded over them. The shape is
+    fixed, so no chunk size, resume or padding ever recompiles it, and every draw goes
+    through the same compiled code. On each device a ``lax.map`` runs its draw, so
+    decompositions are never batched across draws (DESIGN §6). ``f`` runs
+    :func:`learn_draw` and then each of :data:`PARTS`, each its own jitted program (the
+    same results as :func:`evaluate_draw` to roundoff). Returns ``(f, mesh)``.
     """
     mesh = Mesh(np.asarray(devices), ("draws",))
-    one = functools.partial(evaluate_draw, shape=shape)
 
-    def local(draws, *shared):
-        return jax.lax.map(lambda d: one(d, *shared), draws)
+    def sharded(fn, per_draw: int, shared: int):
+        def local(*args):
+            return jax.lax.map(lambda one: fn(*one, *args[per_draw:]), args[:per_draw])
 
-    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P("draws"),) + (P(),) * 9, out_specs=P("draws"), check_vma=False)
-    return jax.jit(sharded), mesh
+        specs = (P("draws"),) * per_draw + (P(),) * shared
+        return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=P("draws"), check_vma=False))
+
+    learn = sharded(functools.partial(learn_draw, shape=shape), 1, _LEARN_SHARED)
+    parts = tuple(sharded(functools.partial(part, shape=shape), 2, 7) for part in PARTS)
+    return _Step(learn, parts), mesh
 
 
 @functools.cache
 def _compiled_step(shape: Shape, devices: tuple, n_gammas: int):
-    """The compiled step and the sharding of its draw argument (compiled once per process)."""
-    fn, mesh = step_function(shape, devices)
+    """The compiled step and the sharding of its draw argument (compiled once per process): each program
+    compiled ahead of time on example arguments, the parts on the learned results of an example call."""
+    step, mesh = step_function(shape, devices)
     sharding = NamedSharding(mesh, P("draws"))
     example = _shared_arguments(SweepConfig(gammas=(1.0,) * n_gammas))  # only shapes and dtypes matter
-    return fn.lower(jax.device_put(np.zeros(len(devices), np.int64), sharding), *example).compile(), sharding
+    draws = jax.device_put(np.zeros(len(devices), np.int64), sharding)
+    learn = step.learn.lower(draws, *example[:_LEARN_SHARED]).compile()
+    learned = learn(draws, *example[:_LEARN_SHARED])
+    k_data, gammas, Q, R, _, noise_scale, tol, gamma_max = example[1:]
+    parts = tuple(
+        part.lower(draws, learned, k_data, gammas, Q, R, noise_scale, tol, gamma_max).compile() for part in step.parts
+    )
+    return _Step(learn, parts), sharding
 
 
 def _shared_arguments(config: SweepConfig):
