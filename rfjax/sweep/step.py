@@ -151,11 +151,9 @@ def evaluate_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, ga
     shapes and caps come from ``shape``. Learning is :func:`learn_draw`; what is recorded of it
     comes in three parts (:data:`PARTS`), which the sweep's step compiles apart.
     """
-    learned = learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, shape=shape)
-    fields = {}
-    for part in PARTS:
-        fields.update(part(draw, learned, k_data, gammas, Q, R, noise_scale, tol, gamma_max, shape=shape))
-    return DrawResults(**fields)
+    to_learn, to_record = _split_arguments((k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max))
+    learned = learn_draw(draw, *to_learn, shape=shape)
+    return _recorded([functools.partial(part, shape=shape) for part in PARTS], draw, learned, to_record)
 
 
 def _oracle_fields(draw, learned_draw: LearnedDraw, k_data, gammas, Q, R, noise_scale, tol, gamma_max, *, shape) -> dict:
@@ -306,7 +304,24 @@ def _regulator_fields(draw, k_data, params, system, Q, R, noise_scale, tol, shap
 # learn_draw and each part as programs of their own: the compiler's peak memory is then the largest
 # program's, not the whole draw's (2.3 GB for the default study when it was one program).
 PARTS = (_oracle_fields, _certificate_part, _regulator_part)
-_LEARN_SHARED = 8  # learn_draw's arguments after the draw: k_params, k_data, gammas, Q, R, dt, noise_scale, tol
+# The shared arguments of a step (in :func:`_shared_arguments`' order), and which of them learn_draw and the parts take.
+_SHARED = ("k_params", "k_data", "gammas", "Q", "R", "dt", "noise_scale", "tol", "gamma_max")
+_TO_LEARN = ("k_params", "k_data", "gammas", "Q", "R", "dt", "noise_scale", "tol")
+_TO_RECORD = ("k_data", "gammas", "Q", "R", "noise_scale", "tol", "gamma_max")
+
+
+def _split_arguments(shared) -> tuple[tuple, tuple]:
+    """The shared arguments ``(k_params, ..., gamma_max)`` as learn_draw's and as the parts'."""
+    named = dict(zip(_SHARED, shared, strict=True))
+    return tuple(named[k] for k in _TO_LEARN), tuple(named[k] for k in _TO_RECORD)
+
+
+def _recorded(parts, draw, learned, to_record) -> DrawResults:
+    """The DrawResults of a learned draw (or draws): the fields of every part, each called on the same arguments."""
+    fields = {}
+    for part in parts:
+        fields.update(part(draw, learned, *to_record))
+    return DrawResults(**fields)
 
 
 class _Step(NamedTuple):
@@ -315,12 +330,9 @@ class _Step(NamedTuple):
     learn: object
     parts: tuple
 
-    def __call__(self, draws, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, gamma_max):
-        learned = self.learn(draws, k_params, k_data, gammas, Q, R, dt, noise_scale, tol)
-        fields = {}
-        for part in self.parts:
-            fields.update(part(draws, learned, k_data, gammas, Q, R, noise_scale, tol, gamma_max))
-        return DrawResults(**fields)
+    def __call__(self, draws, *shared):
+        to_learn, to_record = _split_arguments(shared)
+        return _recorded(self.parts, draws, self.learn(draws, *to_learn), to_record)
 
 
 @functools.cache
@@ -344,8 +356,8 @@ def step_function(shape: Shape, devices: tuple):
         specs = (P("draws"),) * per_draw + (P(),) * shared
         return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=P("draws"), check_vma=False))
 
-    learn = sharded(functools.partial(learn_draw, shape=shape), 1, _LEARN_SHARED)
-    parts = tuple(sharded(functools.partial(part, shape=shape), 2, 7) for part in PARTS)
+    learn = sharded(functools.partial(learn_draw, shape=shape), 1, len(_TO_LEARN))
+    parts = tuple(sharded(functools.partial(part, shape=shape), 2, len(_TO_RECORD)) for part in PARTS)
     return _Step(learn, parts), mesh
 
 
@@ -357,12 +369,10 @@ def _compiled_step(shape: Shape, devices: tuple, n_gammas: int):
     sharding = NamedSharding(mesh, P("draws"))
     example = _shared_arguments(SweepConfig(gammas=(1.0,) * n_gammas))  # only shapes and dtypes matter
     draws = jax.device_put(np.zeros(len(devices), np.int64), sharding)
-    learn = step.learn.lower(draws, *example[:_LEARN_SHARED]).compile()
-    learned = learn(draws, *example[:_LEARN_SHARED])
-    k_data, gammas, Q, R, _, noise_scale, tol, gamma_max = example[1:]
-    parts = tuple(
-        part.lower(draws, learned, k_data, gammas, Q, R, noise_scale, tol, gamma_max).compile() for part in step.parts
-    )
+    to_learn, to_record = _split_arguments(example)
+    learn = step.learn.lower(draws, *to_learn).compile()
+    learned = learn(draws, *to_learn)
+    parts = tuple(part.lower(draws, learned, *to_record).compile() for part in step.parts)
     return _Step(learn, parts), sharding
 
 
