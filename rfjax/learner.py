@@ -740,8 +740,8 @@ def learn(
     ``method="svd"`` the minimum-norm solve of the whole N-row regressor by SVD at every
     iteration (slower, the reference). Problems are independent: one whose data are
     rank-deficient, diverged or non-finite gets its status and leaves the others as if
-    solved alone. ``batch_size``: problems vectorised together on the "qr" method's fast
-    path; it changes the speed (for the 27-unknown channel problems 32 at a time took
+    solved alone. ``batch_size``: at most this many problems vectorised together on the
+    "qr" method's fast path, in batches evened out over the problems; it changes the speed (for the 27-unknown channel problems 32 at a time took
     0.8x the CPU time of one at a time, and 1.6x the compile time), not the answer beyond roundoff.
 
     ``warm_start``: the discounts of a problem are learned in their order along the γ axis,
@@ -792,11 +792,11 @@ def learn(
         # The fast path for all, one (problem, γ) at a time unless batch_size says otherwise:
         # on CPU each keeps its working set in cache (bench/README.md), and every LAPACK call
         # stays unbatched (batched QR inside a multi-device shard_map can hang, DESIGN §6).
-        # Then, one by one, _learn_qr where its answer does not stand, with the branches of
-        # the verdict (lax.cond) run only where they are taken.
+        # Then, one by one, _learn_qr where its answer does not stand (_redone), with the
+        # branches of the verdict (lax.cond) run only where they are taken.
         fast = partial(_learn_qr_fast, max_iters=max_iters, keep_history=keep_history, line_search=line_search)
         first, sound = _map_in_batches(partial(one, solve=fast), args, batch_size)
-        return jax.lax.map(lambda a: jax.lax.cond(a[0], lambda: a[1], lambda: one(a[2])), (sound, first, args))
+        return _redone(one, first, sound, args)
 
     fields = (data.delta_xx, data.int_xx, data.int_xu, data.int_cost)
     problem_args = (data.max_abs_state, R, K0, tol, accuracy, rank_rtol)
@@ -823,13 +823,31 @@ def learn(
     return jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1).reshape(batch + (gammas,) + x.shape[2:]), out)
 
 
+def _redone(solve, results, sound, args):
+    """``results`` with problem i's replaced by ``solve`` of its ``args`` wherever ``sound[i]`` is False.
+
+    A loop over those problems only, one at a time (most often none): a map over all of them
+    with a branch each would slice every problem's data and results in and out.
+    """
+    size = sound.shape[0]
+    unsound = jnp.nonzero(~sound, size=size, fill_value=0)[0]
+
+    def redo(j, results):
+        i = unsound[j]
+        solved = solve(jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), args))
+        return jax.tree.map(lambda x, y: jax.lax.dynamic_update_index_in_dim(x, y, i, 0), results, solved)
+
+    return jax.lax.fori_loop(0, jnp.sum(~sound), redo, results)
+
+
 def _map_in_batches(f, args, batch_size: int):
-    """``lax.map(f, args)``, vmapped over ``batch_size`` problems at a time (the last batch padded with copies)."""
+    """``lax.map(f, args)``, vmapped over at most ``batch_size`` problems at a time: the fewest batches, evened
+    out (100 problems at 32 go as 4 of 25, not 4 of 32 with 28 copies), the last one padded with copies if need be."""
     size = jax.tree.leaves(args)[0].shape[0]
     if batch_size <= 1 or size <= 1:
         return jax.lax.map(f, args)
-    batch_size = min(batch_size, size)
     chunks = -(-size // batch_size)
+    batch_size = -(-size // chunks)
     pad = chunks * batch_size - size
 
     def batched(x):

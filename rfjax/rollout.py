@@ -31,6 +31,7 @@ episode.
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import NamedTuple
 
@@ -118,17 +119,58 @@ def _stage_weights(gamma, h, steps: int):
     return (quad.reshape(-1)[None, :] * jnp.exp(-gamma[:, None] * offsets.reshape(-1)[None, :])).astype(h.dtype)
 
 
-def _exploration_samples(nu: Exploration, T, h, steps: int, intervals: int):
+class _Tones(NamedTuple):
+    """The built-in exploration of a problem's episodes as its samples need it: amplitudes, and the
+    cosines and sines of the phases φ, of ω T (an interval) and of ω h/2 (half a step), ``[E, m, tones]``.
+
+    Formed for all problems before their loop (:func:`_drawn_exploration`): inside it the compiler
+    fuses a sine into the products that use it, and evaluates it again for every sample."""
+
+    amplitude: jax.Array
+    cos_phase: jax.Array
+    sin_phase: jax.Array
+    cos_interval: jax.Array
+    sin_interval: jax.Array
+    cos_half_step: jax.Array
+    sin_half_step: jax.Array
+
+    @classmethod
+    def of(cls, nu: Exploration, T, h) -> _Tones:
+        return cls(
+            nu.amplitude, jnp.cos(nu.phase), jnp.sin(nu.phase), jnp.cos(nu.frequency * T), jnp.sin(nu.frequency * T),
+            jnp.cos(nu.frequency * (0.5 * h)), jnp.sin(nu.frequency * (0.5 * h)),
+        )  # fmt: skip
+
+
+def _rotations(c, s, count: int):
+    """cos and sin of k·θ for k = 0 … count-1 from c = cos θ and s = sin θ, ``[..., count]`` each, by
+    doubling: e^{ikθ} as products of e^{iθ}'s powers (the error of the k-th grows like k ε, as that of
+    sin(kθ) does with kθ rounded)."""
+    c, s = c[..., None], s[..., None]  # e^{iLθ}, L = the count so far
+    C, S = jnp.ones_like(c), jnp.zeros_like(s)
+    while C.shape[-1] < count:
+        C, S = jnp.concatenate([C, C * c - S * s], axis=-1), jnp.concatenate([S, S * c + C * s], axis=-1)
+        c, s = c * c - s * s, 2.0 * s * c
+    return C[..., :count], S[..., :count]
+
+
+def _exploration_samples(tones: _Tones, steps: int, intervals: int):
     """ν at t = i T + j h/2 (interval i, j = 0..2 steps) for every episode: ``[I, E, 2 steps + 1, m]``.
 
-    By the addition theorem, sin(ω(iT + τ) + φ) = sin(ω iT + φ) cos(ωτ) + cos(ω iT + φ) sin(ωτ):
-    a few sines per interval instead of one per sample.
+    By the addition theorem, sin(ω(iT + τ) + φ) = sin(ω iT + φ) cos(ωτ) + cos(ω iT + φ) sin(ωτ), and
+    both factors are rotations by multiples of one angle (:func:`_rotations`): three sines and
+    cosines per tone (:class:`_Tones`) instead of one per sample.
     """
-    start = nu.frequency[..., None] * (jnp.arange(intervals) * T) + nu.phase[..., None]  # [E, m, F, I]
-    offset = nu.frequency[..., None] * (0.5 * h * jnp.arange(2 * steps + 1))  # [E, m, F, J]
-    amplitude = nu.amplitude[..., None]
-    return jnp.einsum("emfi,emfj->iejm", jnp.sin(start), amplitude * jnp.cos(offset)) + jnp.einsum(
-        "emfi,emfj->iejm", jnp.cos(start), amplitude * jnp.sin(offset)
+    cos_iT, sin_iT = _rotations(tones.cos_interval, tones.sin_interval, intervals)  # [E, m, F, I]
+    cos_phase, sin_phase = tones.cos_phase[..., None], tones.sin_phase[..., None]
+    sin_start = sin_phase * cos_iT + cos_phase * sin_iT  # sin(ω iT + φ)
+    cos_start = cos_phase * cos_iT - sin_phase * sin_iT
+    cos_offset, sin_offset = _rotations(tones.cos_half_step, tones.sin_half_step, 2 * steps + 1)  # [E, m, F, J]
+    amplitude = tones.amplitude[..., None]
+    return jnp.einsum(
+        "emfi,emfj->iejm",
+        jnp.concatenate([sin_start, cos_start], axis=2),
+        jnp.concatenate([amplitude * cos_offset, amplitude * sin_offset], axis=2),
     )
 
 
@@ -230,32 +272,53 @@ def _lower_toeplitz(powers, count: int):
     return jnp.where((lag >= 0)[:, :, None, None], powers[np.maximum(lag, 0)], 0.0)
 
 
+def _chained(T, X0, F):
+    """The states X_c = T^c X_0 + Σ_{j<c} T^{c-1-j} F_j (c = 0 … count) of a chain of equal segments with
+    transition ``T [n, n]`` and forcing ``F [count, ..., n]`` (what each segment adds by its end), from
+    ``X0 [..., n]``: ``[count + 1, ..., n]``, by the powers of T (no segment after another)."""
+    count = F.shape[0]
+    powers, _ = _powers(T, count + 1)  # T^0 .. T^count
+    return jnp.einsum("...x,cyx->c...y", X0, powers) + jnp.einsum(
+        "j...x,cjyx->c...y", F, _lower_toeplitz(powers, count + 1)[:, :count]
+    )
+
+
+def _sub_interval(steps: int, n: int, width: int) -> int:
+    """The steps of a sub-interval in :func:`_steps_by_convolution`: the divisor b of ``steps`` with the least
+    cost per step, width·n·b within a sub-interval (its Toeplitz product) and steps·n²/(2b²) across them
+    (their chain), about (steps·n / width)^(1/3); for a prime count, 1 or all of them."""
+    return min((b for b in range(1, steps + 1) if steps % b == 0), key=lambda b: width * n * b + steps * n * n / (2 * b * b))
+
+
 def _steps_by_convolution(step_map, X0, w):
     """:func:`_steps` by the convolution sum, for a small plant: X_{i,k} = Φ^k X_i + Σ_{j<k} Φ^{k-1-j} Γ w_{i,j}.
 
-    Within an interval every step state is a linear image of the interval's first state
-    and its exploration samples, so all of them are two matrix products with the powers
-    of Φ (a block-Toeplitz matrix of S·3m by S·n). The interval boundaries
-    X_{i+1} = Φ^S X_i + F_i follow the same way from the powers of Φ^S, and the powers come
-    by doubling, so nothing runs step after step (on CPU each step of a loop costs more than
-    its small product). The same states to roundoff. Its cost grows with (S n)², so it pays
-    only for a plant of a few states (a decoupled block).
+    Every state is a linear image of an earlier state and the exploration samples between,
+    so all of them are matrix products with the powers of Φ, on three levels: the interval
+    boundaries X_{i+1} = Φ^S X_i + F_i (:func:`_chained`), within each interval the
+    boundaries of its sub-intervals of b steps (:func:`_sub_interval`) the same way with Φ^b,
+    and within each sub-interval its steps by one block-Toeplitz product (b·3m by b·n). The
+    powers come by doubling, so nothing runs step after step (on CPU each step of a loop
+    costs more than its small product), and the three levels cost about 3mnb + Sn²/(2b²)
+    products a step where one Toeplitz product over the interval costs 3mnS. The same
+    states to roundoff.
+    Its cost grows with n², so it pays only for a plant of a few states (a decoupled block).
     """
     n = X0.shape[-1]
     intervals, E, steps, width = w.shape
+    b = _sub_interval(steps, n, width)
     Phi, Gam = step_map[:, :n], step_map[:, n:]
-    powers, Phi_interval = _powers(Phi, steps)  # Φ^0 .. Φ^{S-1}; Φ^S
-    forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [S, 3m, n]: Φ^d Γ, transposed
-    toeplitz = jnp.transpose(_lower_toeplitz(forced, steps), (1, 2, 0, 3)).reshape(steps * width, steps * n)  # [j·, k·]
-    to_end = forced[::-1].reshape(steps * width, n)  # w_{i,j} -> X_{i+1}: Φ^{S-1-j} Γ
-    W = w.reshape(intervals, E, steps * width)
-    boundary_powers, _ = _powers(Phi_interval, intervals + 1)  # (Φ^S)^0 .. (Φ^S)^I
-    X_boundary = jnp.einsum("ex,iyx->iey", X0, boundary_powers) + jnp.einsum(
-        "jex,ijyx->iey", W @ to_end, _lower_toeplitz(boundary_powers, intervals + 1)[:, :intervals]
-    )  # [I+1, E, n]: X_i = (Φ^S)^i X_0 + Σ_{j<i} (Φ^S)^{i-1-j} F_j
-    X_start = X_boundary[:-1]
-    Xk = jnp.einsum("iex,kyx->ieky", X_start, powers) + (W @ toeplitz).reshape(intervals, E, steps, n)
-    return Xk, X_boundary[-1]
+    powers, Phi_b = _powers(Phi, b)  # Φ^0 .. Φ^{b-1}; Φ^b
+    forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [b, 3m, n]: Φ^d Γ, transposed
+    toeplitz = jnp.transpose(_lower_toeplitz(forced, b), (1, 2, 0, 3)).reshape(b * width, b * n)  # [j·, k·]
+    W = w.reshape(intervals, E, steps // b, b * width)  # the exploration of each sub-interval
+    F_sub = jnp.moveaxis(W @ forced[::-1].reshape(b * width, n), 2, 0)  # [S/b, I, E, n]: its forcing by its end
+    sub_powers, Phi_interval = _powers(Phi_b, steps // b)  # (Φ^b)^0 .. (Φ^b)^{S/b - 1}; Φ^S
+    F_interval = jnp.einsum("ciex,cyx->iey", F_sub, sub_powers[::-1])  # [I, E, n]: the interval's forcing by its end
+    X_boundary = _chained(Phi_interval, X0, F_interval)  # [I + 1, E, n]
+    Y = jnp.moveaxis(_chained(Phi_b, X_boundary[:-1], F_sub)[:-1], 0, 2)  # [I, E, S/b, n]: the sub-intervals' first states
+    Xk = jnp.einsum("iecx,ryx->iecry", Y, powers) + (W @ toeplitz).reshape(intervals, E, steps // b, b, n)
+    return Xk.reshape(intervals, E, steps, n), X_boundary[-1]
 
 
 def _flight(A, B, K0, X0, w, dt, by_convolution: bool):
@@ -373,13 +436,14 @@ def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
     return out
 
 
-def _drawn_exploration(key, noise_scale, *, episodes: int, m: int, exploration, dtype):
-    """Episode e's built-in exploration, drawn from ``fold_in(key, e)`` (fields ``[E, m, tones]``); None for a
-    user's signal."""
+def _drawn_exploration(key, noise_scale, dt, *, episodes: int, m: int, steps: int, exploration, dtype):
+    """Episode e's built-in exploration, drawn from ``fold_in(key, e)``, as :class:`_Tones` (fields
+    ``[E, m, tones]``) for RK4 steps of ``dt`` and intervals of ``steps``; None for a user's signal."""
     if not isinstance(exploration, Sinusoids):
         return None
     keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(episodes))
-    return jax.vmap(lambda k: sinusoids(k, m, noise_scale, exploration.tones, dtype, exploration))(keys)
+    nu = jax.vmap(lambda k: sinusoids(k, m, noise_scale, exploration.tones, dtype, exploration))(keys)
+    return _Tones.of(nu, steps * dt, dt)
 
 
 def _noise_key(key):
@@ -388,9 +452,9 @@ def _noise_key(key):
 
 
 def _episodes(
-    A, B, C, Q, K0, X0, gamma, nu, noise_key, dt, noise, steps: int, intervals: int, exploration, blocks, decoupled
+    A, B, C, Q, K0, X0, gamma, tones, noise_key, dt, noise, steps: int, intervals: int, exploration, blocks, decoupled
 ):
-    """All E episodes of one problem (``X0 [E, n]``, ``nu`` of :func:`_drawn_exploration`); fields
+    """All E episodes of one problem (``X0 [E, n]``, ``tones`` of :func:`_drawn_exploration`); fields
     ``[G, E*intervals, ...]``.
 
     The flight (:func:`_block_signals`), then the accumulators of the whole flight by
@@ -403,8 +467,8 @@ def _episodes(
     n, m = B.shape
     E = X0.shape[0]
     T = steps * dt
-    if nu is not None:
-        samples = _exploration_samples(nu, T, dt, steps, intervals)
+    if tones is not None:
+        samples = _exploration_samples(tones, steps, intervals)
     else:
         samples = _signal_samples(exploration, T, dt, steps, intervals, E, A.dtype)
     w = jnp.concatenate([samples[:, :, 0:-1:2], samples[:, :, 1::2], samples[:, :, 2::2]], axis=-1)  # [I, E, steps, 3m]
@@ -465,9 +529,12 @@ def collect(
     the data would not be its flight: leave it False unless the model says so.
     """
     _check_decoupled(blocks, decoupled)
-    nu = _drawn_exploration(key, noise_scale, episodes=X0.shape[0], m=B.shape[1], exploration=exploration, dtype=A.dtype)
+    tones = _drawn_exploration(
+        key, noise_scale, dt, episodes=X0.shape[0], m=B.shape[1], steps=steps_per_interval, exploration=exploration,
+        dtype=A.dtype,
+    )  # fmt: skip
     return _episodes(
-        A, B, C, Q, K0, X0, gamma, nu, _noise_key(key), dt, noise, steps_per_interval, intervals, exploration, blocks,
+        A, B, C, Q, K0, X0, gamma, tones, _noise_key(key), dt, noise, steps_per_interval, intervals, exploration, blocks,
         decoupled,
     )  # fmt: skip
 
@@ -485,8 +552,11 @@ def collect_batch(
     _check_decoupled(blocks, decoupled)
     # The explorations of every problem in one vectorised draw (on CPU the generator's loop costs
     # per call, not per number); the same numbers as one problem's own draw in collect.
-    draw = partial(_drawn_exploration, episodes=X0.shape[1], m=B.shape[-1], exploration=exploration, dtype=A.dtype)
-    nu = jax.vmap(draw)(key, noise_scale)
+    draw = partial(
+        _drawn_exploration, episodes=X0.shape[1], m=B.shape[-1], steps=steps_per_interval, exploration=exploration,
+        dtype=A.dtype,
+    )  # fmt: skip
+    tones = jax.vmap(draw)(key, noise_scale, dt)
     one = partial(
         _episodes, steps=steps_per_interval, intervals=intervals, exploration=exploration, blocks=blocks,
         decoupled=decoupled,
@@ -494,7 +564,7 @@ def collect_batch(
     # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
     # CPU each keeps its working set in cache, which is faster (bench/README.md); for the
     # channels' data (4 episodes, blocks), vmapped batches of 4 to 250 were no faster.
-    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, nu, jax.vmap(_noise_key)(key), dt, noise))
+    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, tones, jax.vmap(_noise_key)(key), dt, noise))
 
 
 def collect_problems(

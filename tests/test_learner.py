@@ -146,3 +146,30 @@ def test_bad_tracking_inputs_are_named():
     bad = rotorcraft.RotorcraftParams.from_array(np.where(np.arange(18) == 2, -1.0, params.stack()))
     with pytest.raises(ValueError, match="bx"):
         rfjax.learn_tracking(bad, [0.1], key=jax.random.PRNGKey(0))
+
+
+def test_batches_are_evened_out_and_only_the_unsound_are_solved_again():
+    # learn's fast path runs at most batch_size problems at a time, in the fewest batches evened
+    # out (100 at 32: 4 of 25, no padded copies); then _redone solves again exactly the problems
+    # whose fast answer does not stand, against a Python loop.
+    rng = np.random.default_rng(2)
+
+    def fast(a):
+        return {"y": a[0] * 2.0 + a[1], "s": jnp.sum(a[1])}
+
+    def slow(a):
+        return {"y": a[0] - a[1], "s": jnp.prod(a[1])}
+
+    for size, batch in ((1, 4), (5, 8), (7, 3), (100, 32)):
+        args = (jnp.asarray(rng.normal(size=(size, 3))), jnp.asarray(rng.normal(size=(size, 3))))
+        ours = learner._map_in_batches(fast, args, batch)
+        for key, value in jax.lax.map(fast, args).items():
+            np.testing.assert_allclose(ours[key], value, rtol=1e-15)
+        sound = jnp.asarray(rng.random(size) < 0.6)
+        redone = learner._redone(slow, ours, sound, args)
+        for i in range(size):
+            expected = (fast if sound[i] else slow)((args[0][i], args[1][i]))
+            for key in expected:
+                np.testing.assert_allclose(redone[key][i], expected[key], rtol=1e-15)
+    jaxpr = str(jax.make_jaxpr(lambda a: learner._map_in_batches(fast, a, 32))((jnp.ones((100, 3)), jnp.ones((100, 3)))))
+    assert "f64[4,25,3]" in jaxpr and "128" not in jaxpr

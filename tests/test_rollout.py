@@ -115,3 +115,46 @@ def test_exploration_is_seeded_with_the_documented_rms():
     t = jnp.linspace(0.0, 4000.0, 400_001)
     rms = np.sqrt(np.mean(np.asarray(jax.vmap(nu)(t)) ** 2, axis=0))
     np.testing.assert_allclose(rms, 2.0, rtol=0.05)
+
+
+def test_rotations_by_doubling_match_the_sines_of_the_multiples():
+    # The exploration's samples are rotations by multiples of one angle, taken by doubling:
+    # for any count, and over a long window (600 intervals), as accurate as sin(kθ) itself.
+    angle = np.array([0.0, 0.013, 0.7, 3.1, 10.0])
+    for count in (1, 2, 3, 13, 41, 600):
+        C, S = rollout._rotations(jnp.cos(angle), jnp.sin(angle), count)
+        k = np.arange(count)
+        assert C.shape == S.shape == (angle.size, count)
+        np.testing.assert_allclose(C, np.cos(angle[:, None] * k), rtol=0, atol=5e-12)
+        np.testing.assert_allclose(S, np.sin(angle[:, None] * k), rtol=0, atol=5e-12)
+
+
+def test_exploration_samples_are_the_signal_at_the_stage_times():
+    # Three sines and cosines per tone (_Tones), the samples from their rotations: the signal
+    # ν_e(t) of each episode at t = i T + j h/2, over 150 intervals.
+    steps, intervals, h = 20, 150, 0.005
+    keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(3), e))(jnp.arange(3))
+    nu = jax.vmap(lambda k: rollout.sinusoids(k, 2, jnp.array([0.7, 1.3])))(keys)
+    samples = rollout._exploration_samples(rollout._Tones.of(nu, steps * h, h), steps, intervals)
+    t = np.arange(intervals)[:, None] * steps * h + 0.5 * h * np.arange(2 * steps + 1)[None, :]
+    amp, freq, phase = (np.asarray(x) for x in nu)  # [E, m, tones]
+    direct = np.einsum("emf,ijemf->iejm", amp, np.sin(freq * t[:, :, None, None, None] + phase))
+    assert samples.shape == (intervals, 3, 2 * steps + 1, 2)
+    np.testing.assert_allclose(samples, direct, rtol=0, atol=1e-12)
+
+
+def test_steps_by_convolution_match_the_recurrence():
+    # A small plant's steps on three levels (intervals, sub-intervals, steps), against the
+    # step-by-step recurrence: S of one step, prime, a square, the defaults' 20, the regulator's 80.
+    A, B, _, _, K0 = plant(3)
+    step_map, _ = rollout._rk4_maps(jnp.asarray(A), jnp.asarray(B), jnp.asarray(K0), DT)
+    rng = np.random.default_rng(11)
+    X0 = rng.normal(size=(2, A.shape[0]))
+    for steps, sub in ((1, 1), (7, 1), (16, 2), (20, 2), (80, 4)):
+        assert rollout._sub_interval(steps, A.shape[0], 3 * B.shape[1]) == sub
+        w = rng.normal(size=(6, 2, steps, 3 * B.shape[1]))
+        ours, last = rollout._steps_by_convolution(step_map, jnp.asarray(X0), jnp.asarray(w))
+        theirs, last_theirs = rollout._steps(step_map, jnp.asarray(X0), jnp.asarray(w))
+        scale = np.max(np.abs(theirs))
+        assert np.max(np.abs(ours - theirs)) < 1e-13 * scale, steps
+        assert np.max(np.abs(last - last_theirs)) < 1e-13 * scale, steps
