@@ -741,8 +741,9 @@ def learn(
     iteration (slower, the reference). Problems are independent: one whose data are
     rank-deficient, diverged or non-finite gets its status and leaves the others as if
     solved alone. ``batch_size``: at most this many problems vectorised together on the
-    "qr" method's fast path, in batches evened out over the problems; it changes the speed (for the 27-unknown channel problems 32 at a time took
-    0.8x the CPU time of one at a time, and 1.6x the compile time), not the answer beyond roundoff.
+    "qr" method's fast path, in batches evened out over the problems; it changes the speed
+    (for the 27-unknown channel problems 32 at a time took 0.8x the CPU time of one at a
+    time, and 1.6x the compile time), not the answer beyond roundoff.
 
     ``warm_start``: the discounts of a problem are learned in their order along the γ axis,
     and each policy iteration starts from the gain learned at the previous γ where that

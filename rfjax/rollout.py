@@ -31,7 +31,6 @@ episode.
 
 from __future__ import annotations
 
-import math
 from functools import partial
 from typing import NamedTuple
 
