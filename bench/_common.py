@@ -111,13 +111,20 @@ def problem_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, it
 def decoupled_collection_flops(n: int, m: int, rows: int, steps_per_interval: int, gammas: int = 1, intervals: int = 13):
     """FLOPs of one block's noise-free data flown apart (rollout's ``decoupled``), by the leading terms, per row.
 
-    Per interval (a row) of S steps: the forcing of the interval's end 6Smn, the boundaries by
-    the convolution with the powers of Φ^S 2n² + I n² (I intervals), the step states by the
-    convolution sum 2Sn² + 6S²mn; per γ the steps' weighted outer products 2S d² (d = n + 3m)
-    and their map to the integrals 2 d² (n+m)², and the cost 2n² (Ic = ⟨CᵀQC, Ixx⟩).
+    Per interval (a row) of S steps in sub-intervals of b (rollout._sub_interval): the forcing of
+    each sub-interval's end 6Smn and of the interval's end 2(S/b)n², the boundaries by the
+    convolution with the powers of Φ^S 2n² + I n² (I intervals), the sub-intervals' first
+    states by the same with Φ^b 2(S/b)n² + (S/b)²n², the step states 2Sn² + 6Sbmn; per γ the
+    steps' weighted outer products 2S d² (d = n + 3m) and their map to the integrals
+    2 d² (n+m)², and the cost 2n² (Ic = ⟨CᵀQC, Ixx⟩).
     """
+    from rfjax.rollout import _sub_interval
+
     S, d = steps_per_interval, n + 3 * m
-    per_row = 6 * S * m * n + 2 * n * n + intervals * n * n + 2 * S * n * n + 6 * S * S * m * n
+    b = _sub_interval(S, n, 3 * m)
+    c = S // b
+    per_row = 6 * S * m * n + 2 * c * n * n + 2 * n * n + intervals * n * n + 2 * c * n * n + c * c * n * n
+    per_row += 2 * S * n * n + 6 * S * b * m * n
     return float(rows * (per_row + gammas * (2 * S * d * d + 2 * d * d * (n + m) ** 2 + 2 * n * n)))
 
 
