@@ -300,8 +300,8 @@ def _steps_by_convolution(step_map, X0, w):
     powers come by doubling, so nothing runs step after step (on CPU each step of a loop
     costs more than its small product), and the three levels cost about 3mnb + Sn²/(2b²)
     products a step where one Toeplitz product over the interval costs 3mnS. The same
-    states to roundoff.
-    Its cost grows with n², so it pays only for a plant of a few states (a decoupled block).
+    states to roundoff. Its cost grows with n², so it pays only for a plant of a few states
+    (a decoupled block).
     """
     n = X0.shape[-1]
     intervals, E, steps, width = w.shape
