@@ -68,6 +68,34 @@ def solve_sylvester(A: jax.Array, B: jax.Array, C: jax.Array) -> jax.Array:
     return jnp.linalg.solve(lhs, C.T.reshape(-1)).reshape(m, n).T
 
 
+def solve_sylvester_triangular(A: jax.Array, T: np.ndarray, C: jax.Array) -> jax.Array:
+    """X with A X + X T = C for a constant upper-triangular ``T [m, m]`` (a NumPy array), ``A [n, n]``, ``C [n, m]``.
+
+    Bartels and Stewart's column recursion with T already triangular: column j solves
+    (A + T_jj I) x_j = c_j - Σ_{i<j} T_ij x_i. Columns that depend only on earlier levels and
+    share T_jj are solved together, with one LU per distinct T_jj: for the leader's
+    A_s = [[0, I], [0, 0]] two solves with one LU of A, where the Kronecker form solves one
+    system n m times as large.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    m = T.shape[0]
+    if np.any(np.tril(T, -1)):
+        raise ValueError("solve_sylvester_triangular: T must be upper triangular")
+    level = np.zeros(m, int)
+    for j in range(m):
+        level[j] = 1 + max((level[i] for i in range(j) if T[i, j] != 0), default=-1)
+    eye = jnp.eye(A.shape[-1], dtype=A.dtype)
+    factors = {d: lu_factor(A + d * eye) for d in dict.fromkeys(np.diag(T).tolist())}
+    X = jnp.zeros(C.shape, jnp.result_type(A, C))
+    for lev in range(level.max() + 1):
+        for d, lu in factors.items():
+            cols = np.flatnonzero((level == lev) & (np.diag(T) == d))
+            if cols.size:
+                rhs = C[:, cols] - X @ jnp.asarray(np.triu(T, 1)[:, cols])
+                X = X.at[:, cols].set(lu_solve(lu, rhs))
+    return X
+
+
 def _sign_iteration(Z: jax.Array, W: jax.Array | None, tol: float):
     """sign(Z) by the scaled Newton iteration Z ← (cZ + (cZ)⁻¹)/2, c = |det Z|^(-1/dim).
 
@@ -379,10 +407,11 @@ def tracking_bias(A, B, C, K_f, K_s) -> jax.Array:
     tracking error is e = E ς. Its velocity columns give the bias of a constant-velocity
     leader; its position columns vanish when the plant holds position without input (a4 = 0).
     """
-    A_s, C_s = leader_matrices(jnp.float64)
+    with jax.ensure_compile_time_eval():  # constants: the solve's structure is read off A_s
+        A_s, C_s = (np.asarray(x) for x in leader_matrices(jnp.float64))
 
     def one(A, B, C, K_f, K_s):
-        Pi = solve_sylvester(A + B @ K_f, -A_s, -B @ K_s)
+        Pi = solve_sylvester_triangular(A + B @ K_f, -A_s, -B @ K_s)  # A_s is upper triangular (eq. 6)
         return C @ Pi - C_s
 
     return jnp.vectorize(one, signature="(n,n),(n,m),(p,n),(m,n),(m,r)->(p,r)")(A, B, C, K_f, K_s)
@@ -436,9 +465,9 @@ def optimal_abscissa(A, B, Q, R, gamma) -> jax.Array:
 MARGINS = ("care", "hamiltonian")
 
 
-@partial(jax.jit, static_argnames=("grid_points", "bisection_steps", "margin"))
+@partial(jax.jit, static_argnames=("grid_points", "root_steps", "margin"))
 def critical_discount(
-    A, B, C, Q, R, gamma_max=GAMMA_MAX, grid_points: int = 96, bisection_steps: int = 60, peak_steps: int = 24,
+    A, B, C, Q, R, gamma_max=GAMMA_MAX, grid_points: int = 96, root_steps: int = 60, peak_steps: int = 24,
     margin: str = "care",
 ) -> jax.Array:  # fmt: skip
     """Exact critical discount γ_c [...]: the smallest γ at which A + B K_f(γ) stops being Hurwitz.
@@ -449,7 +478,9 @@ def critical_discount(
     the highest local maximum of the scan before its first non-Hurwitz point, when it is
     within ``PEAK_REACH`` of 0, is climbed by ``peak_steps`` golden sections between its
     neighbours; a top above 0 is the first loss of stability. That first sign change is
-    then refined by bisection. ``inf`` when the loop stays Hurwitz up to ``gamma_max``
+    then narrowed to roundoff (a relative width of 4ε) by regula falsi, Illinois' variant,
+    with bisection where an end's margin is NaN: about 8 evaluations where bisection took
+    60, and never more than ``root_steps``. ``inf`` when the loop stays Hurwitz up to ``gamma_max``
     (typical of followers with fast attitude loops); ``0`` when it is not Hurwitz even at
     γ = 0. A γ without a stabilising solution (NaN gain) counts as not Hurwitz.
 
@@ -483,27 +514,63 @@ def critical_discount(
         peaked &= margins[1:-1] > -PEAK_REACH
         k = index[jnp.argmax(jnp.where(peaked, margins[1:-1], -jnp.inf))]
 
-        def golden(_, ends):
-            a, b = ends
-            c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
-            left = alpha(jnp.exp(c)) >= alpha(jnp.exp(d))
-            return jnp.where(left, a, c), jnp.where(left, d, b)
+        def golden(_, section):  # one new point a step: the kept interior point is the next step's other one
+            a, b, c, d, f_c, f_d = section
+            left = f_c >= f_d
+            a, b = jnp.where(left, a, c), jnp.where(left, d, b)
+            x = jnp.where(left, b - GOLDEN * (b - a), a + GOLDEN * (b - a))
+            f_x = alpha(jnp.exp(x))
+            return (a, b, jnp.where(left, x, d), jnp.where(left, c, x),
+                    jnp.where(left, f_x, f_d), jnp.where(left, f_c, f_x))  # fmt: skip
 
-        a, b = jax.lax.fori_loop(0, jnp.where(peaked.any(), peak_steps, 0), golden,
-                                 (jnp.log(grid[k - 1]), jnp.log(grid[k + 1])))  # fmt: skip
+        a, b = jnp.log(grid[k - 1]), jnp.log(grid[k + 1])
+        climbs = jnp.where(peaked.any(), peak_steps, 0)
+        c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
+        f_c, f_d = jax.vmap(alpha)(jnp.exp(jnp.stack([c, d])))
+        a, b, *_ = jax.lax.fori_loop(0, climbs, golden, (a, b, c, d, f_c, f_d))
         top = jnp.exp(0.5 * (a + b))
-        bump = peaked.any() & ~(alpha(top) < 0)
+        f_top = alpha(top)
+        bump = peaked.any() & ~(f_top < 0)
 
-        def bisect(_, bracket):
-            lo, hi = bracket
-            mid = 0.5 * (lo + hi)
-            bad = ~(alpha(mid) < 0)
-            return jnp.where(bad, lo, mid), jnp.where(bad, mid, hi)
-
-        lo = jnp.where(bump, grid[k - 1], grid[jnp.clip(first - 1, 0, grid_points - 1)])
-        hi = jnp.where(bump, top, grid[jnp.clip(first, 0, grid_points - 1)])
-        lo, hi = jax.lax.fori_loop(0, bisection_steps, bisect, (lo, hi))
+        lo_index = jnp.clip(first - 1, 0, grid_points - 1)
+        hi_index = jnp.clip(first, 0, grid_points - 1)
+        lo = jnp.where(bump, grid[k - 1], grid[lo_index])
+        hi = jnp.where(bump, top, grid[hi_index])
+        f_lo = jnp.where(bump, margins[k - 1], margins[lo_index])
+        f_hi = jnp.where(bump, f_top, margins[hi_index])
+        bracketed = (unstable.any() | bump) & (first > 0)
+        hi = _first_crossing(alpha, lo, hi, f_lo, f_hi, bracketed, root_steps)[0]
         return jnp.where(~unstable.any() & ~bump, jnp.inf, jnp.where(first == 0, 0.0, hi))
 
     batched = jnp.vectorize(one, signature="(n,n),(n,m),(p,n),(p,p),(m,m),()->()")
     return batched(A, B, C, Q, R, gamma_max)
+
+
+def _first_crossing(alpha, lo, hi, f_lo, f_hi, bracketed, max_steps: int):
+    """The γ in (lo, hi] where α crosses from negative (at lo) to non-negative or NaN (at hi), to roundoff.
+
+    Regula falsi on the bracket, Illinois' variant (an end kept twice in a row has its
+    margin halved, so neither end stalls), the point held 2ε γ off either end (as in Brent's method);
+    bisection where the unstable end's margin is NaN (no stabilising solution there). Ends at
+    a relative width of 4ε or after ``max_steps``, and returns the unstable end (the
+    smallest γ found not Hurwitz, as bisection did) and the number of evaluations.
+    """
+    eps = jnp.finfo(lo.dtype).eps
+
+    def narrower(state):
+        it, lo, hi, f_lo, f_hi, side = state
+        falsi = jnp.isfinite(f_hi) & (f_hi > f_lo)
+        t = jnp.where(falsi, f_lo / jnp.where(falsi, f_lo - f_hi, -1.0), 0.5)
+        x = jnp.clip(lo + t * (hi - lo), lo + 2.0 * eps * hi, hi - 2.0 * eps * hi)  # Brent's least step off an end
+        f_x = alpha(x)
+        stable = f_x < 0
+        f_lo = jnp.where(stable, f_x, jnp.where(side == -1, 0.5 * f_lo, f_lo))  # NaN counts as unstable
+        f_hi = jnp.where(stable, jnp.where(side == 1, 0.5 * f_hi, f_hi), f_x)
+        return it + 1, jnp.where(stable, x, lo), jnp.where(stable, hi, x), f_lo, f_hi, jnp.where(stable, 1, -1)
+
+    def wider(state):
+        it, lo, hi = state[:3]
+        return bracketed & (it < max_steps) & (hi - lo > 4.0 * eps * hi)
+
+    it, _, hi, *_ = jax.lax.while_loop(wider, narrower, (0, lo, hi, f_lo, f_hi, 0))
+    return hi, it

@@ -231,6 +231,43 @@ def test_tracking_bias_solves_its_sylvester_equation_and_grows_with_gamma():
     assert np.all(np.diff(biases, axis=0) > 0)  # every follower's bias grows with γ
 
 
+def test_triangular_sylvester_solve_matches_scipy_and_refuses_a_lower_entry():
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(7, 7))
+    full = np.triu(rng.normal(size=(5, 5)))
+    # The leader's -A_s (two levels, one LU), a full triangle (a level and an LU per column), a repeated diagonal.
+    for T in (-np.asarray(formation.leader_matrices(jnp.float64)[0]), full, np.array([[1.0, 2, 0], [0, 1, -1], [0, 0, 3]])):
+        C = rng.normal(size=(7, T.shape[0]))
+        X = np.asarray(oracle.solve_sylvester_triangular(jnp.asarray(A), T, jnp.asarray(C)))
+        np.testing.assert_allclose(X, sl.solve_sylvester(A, T, C), rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="upper triangular"):
+        oracle.solve_sylvester_triangular(jnp.asarray(A), full.T, jnp.asarray(rng.normal(size=(7, 5))))
+
+
+@pytest.mark.parametrize(
+    "margin, most_steps",
+    [
+        (lambda g: g - 10.3, 3),  # linear: regula falsi lands on the root
+        (lambda g: jnp.tanh(4.0 * (g - 10.3)) + 0.2 * (g - 10.3) ** 2, 12),  # curved
+        (lambda g: jnp.maximum(g - 10.3, 5.0 * (g - 10.3)) - 1e-3 * jnp.cos(9 * g), 20),  # a kink at the root
+        (lambda g: jnp.where(g < 10.3, g - 10.3, jnp.nan), 60),  # no margin above the root: bisection
+    ],
+)
+def test_first_crossing_narrows_the_grid_bracket_to_roundoff(margin, most_steps):
+    lo, hi = 10.0, 10.0 * 1.076  # the 96-point grid's spacing
+    run = jax.jit(lambda lo, hi: oracle._first_crossing(margin, lo, hi, margin(lo), margin(hi), jnp.asarray(True), 60))
+    found, steps = run(jnp.asarray(lo), jnp.asarray(hi))
+    # Bisection in numpy to the last float: the first γ whose margin is not negative.
+    a, b = lo, hi
+    while np.nextafter(a, b) < b:
+        mid = 0.5 * (a + b)
+        mid = mid if a < mid < b else np.nextafter(a, b)
+        a, b = (mid, b) if float(margin(mid)) < 0 else (a, mid)
+    assert not float(margin(found)) < 0
+    assert abs(float(found) - b) <= 4 * np.finfo(float).eps * b
+    assert int(steps) <= most_steps
+
+
 def test_discount_bound_is_zero_for_rotorcraft_and_correct_otherwise():
     A, B, C = rotorcraft.matrices(rotorcraft.paper_followers())
     np.testing.assert_array_equal(np.asarray(oracle.discount_bound(B, C, Q_PAPER, R_PAPER)), 0.0)
