@@ -479,8 +479,9 @@ def critical_discount(
     within ``PEAK_REACH`` of 0, is climbed by ``peak_steps`` golden sections between its
     neighbours; a top above 0 is the first loss of stability. That first sign change is
     then narrowed to roundoff (a relative width of 4ε) by regula falsi, Illinois' variant,
-    with bisection where an end's margin is NaN: about 8 evaluations where bisection took
-    60, and never more than ``root_steps``. ``inf`` when the loop stays Hurwitz up to ``gamma_max``
+    with bisection where an end's margin is NaN (:func:`_first_crossing`): a median of 11
+    evaluations, at most 18, on the default study's lateral channels, where bisection took
+    60; never more than ``root_steps``. ``inf`` when the loop stays Hurwitz up to ``gamma_max``
     (typical of followers with fast attitude loops); ``0`` when it is not Hurwitz even at
     γ = 0. A γ without a stabilising solution (NaN gain) counts as not Hurwitz.
 
