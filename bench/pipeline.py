@@ -5,7 +5,7 @@ Side by side, in one run, on the same problems:
 1. rfjax: data collection, learning and the stability check of A + B K_f, for the whole
    batch, in fixed-size chunks of draws (the last one padded, so nothing recompiles),
    spread over ``--devices`` CPU devices (default one per core), one host thread each;
-   with each learner of ``--learners``: the four channels (CHANNEL_SETTINGS: 3 episodes,
+   with each learner of ``--learners``: the four channels (CHANNEL_SETTINGS: 4 episodes,
    82 unknowns) and the paper's whole 290-unknown problem (TRACKING_SETTINGS: 30 episodes);
 2. the reference a user would otherwise write (bench/reference.py: solve_ivp with
    Kronecker accumulators per interval, numpy.linalg.lstsq per iteration), one agent at a
