@@ -51,8 +51,9 @@ DEFAULT_TOL = 1e-9  # on the relative change of K between iterations
 DEFAULT_ACCURACY = 1e-6  # on the estimated relative error of K: worse is `ill-conditioned`
 DIVERGENCE_LIMIT = 1e8  # |X| or ‖K‖ beyond this: the behaviour policy or the iteration diverged
 IDENTIFIABLE_RTOL = 1e-6  # an entry of K whose functional keeps this much of its norm in the null space is undetermined
-# K0 is judged not admissible when its value matrix has λ_min(D⁰) < -ADMISSIBLE_RTOL ‖D⁰‖ (or the
-# estimated error of the data, if larger): an observable mode with Re λ(A + B K0) > γ/2 makes D⁰ indefinite.
+# K0 is judged not admissible when its value matrix has λ_min(D⁰) < -ADMISSIBLE_RTOL ‖D⁰‖ (or below 10×
+# the gain's estimated relative error of ‖D⁰‖, or 10 standard deviations of λ_min(D⁰) from the data, if
+# larger): an observable mode with Re λ(A + B K0) > γ/2 makes D⁰ indefinite.
 ADMISSIBLE_RTOL = 1e-6
 # A line-searched fixed point stands if its value matrix is not indefinite beyond this: a
 # non-stabilising solution's value is indefinite by a finite amount, while the data's D of the
@@ -145,8 +146,8 @@ class Status(enum.IntEnum):
     NOT_ADMISSIBLE = (
         4,
         (
-            "K0 is not admissible: its value matrix from the data is indefinite, so A + B K0 - γ/2 I is not Hurwitz; "
-            "pass a stabilising K0"
+            "K0 is not admissible: its value matrix from the data is indefinite beyond the data's error, so "
+            "A + B K0 - γ/2 I is not Hurwitz; pass a stabilising K0"
         ),
     )
     DIVERGED = 5, "the trajectory or the iteration diverged: K0 is not admissible, or the data are too inaccurate"
@@ -403,11 +404,14 @@ def _improved_gain(bottom: _Rows, K, R):
     return jsl.solve_triangular(Rb[:mn, :mn], Rb[:mn, mn], lower=False) / c
 
 
-def _value_block(top: _Rows, bottom: _Rows, K, R):
-    """vech(D) of the policy K by back substitution in the value block (D eliminable)."""
-    h = _improved_gain(bottom, K, R)
-    M_top, b_top = _gain_columns(top, K, R)
-    return jsl.solve_triangular(top.D, b_top - M_top @ h, lower=False)
+def _eliminated(tri: _Triangle, nv: int):
+    """θ = (vech(D), vec(H)) from T(K) by back substitution (D eliminable, the gain block not singular), and
+    the fit's residual: ``(tri, θ, residual)``."""
+    x_H = jsl.solve_triangular(tri.T[nv:, nv:], tri.rhs[nv:], lower=False)
+    x_D = jsl.solve_triangular(tri.T[:nv, :nv], tri.rhs[:nv] - tri.T[:nv, nv:] @ x_H, lower=False)
+    theta = jnp.concatenate([x_D, x_H]) / tri.scale
+    residual = jnp.sqrt(jnp.sum((tri.T @ (theta * tri.scale) - tri.rhs) ** 2) + tri.residual_rest**2)
+    return tri, theta, residual
 
 
 def _step_length(K, step, residual, curvature):
@@ -491,6 +495,24 @@ class _Verdict(NamedTuple):
     error_estimate: jax.Array
 
 
+def _noise_level(residual_norm, dof):
+    """The rows' error level σ from the fit's residual over its ``dof`` spare rows, at its upper confidence
+    bound (see NOISE_LEVEL_CONFIDENCE); infinite without spare rows."""
+    return _noise_level_factor(dof) * residual_norm / jnp.sqrt(jnp.maximum(dof, 1).astype(residual_norm.dtype))
+
+
+def _triangle_value_sd(tri: _Triangle, residual_norm, dof: int):
+    """g ↦ the standard deviation of g · vech(D), D learned from the triangle's problem T θ_c = rhs
+    (θ = θ_c / scale): σ ‖T⁻ᵀ (g / scale, 0)‖, σ the rows' error level (:func:`_noise_level`)."""
+    sigma = _noise_level(residual_norm, dof)
+
+    def sd(g):
+        g_c = jnp.zeros(tri.T.shape[-1], tri.T.dtype).at[: g.size].set(g / tri.scale[: g.size])
+        return sigma * jnp.linalg.norm(jsl.solve_triangular(tri.T, g_c, trans="T", lower=False))
+
+    return sd
+
+
 def _assess(T, scale, sv, Vt, keep, cond, residual_norm, rows_used: int, K, R, nv: int):
     """Rank, identifiability and the forward-error estimate from the SVD of the scaled regressor T
     (``sv``, ``Vt``, ``keep``), or, where ``Vt`` is None, from T's triangle when it is clearly full rank.
@@ -521,7 +543,7 @@ def _assess(T, scale, sv, Vt, keep, cond, residual_norm, rows_used: int, K, R, n
         identifiable = (leak < IDENTIFIABLE_RTOL).reshape(m, n)
         value_determined = jnp.max(jnp.linalg.norm(null[:, :nv], axis=0)) < IDENTIFIABLE_RTOL
     dof = rows_used - rank
-    sigma = _noise_level_factor(dof) * residual_norm / jnp.sqrt(jnp.maximum(dof, 1).astype(T.dtype))
+    sigma = _noise_level(residual_norm, dof)
     dH = (W / scale[nv:, None]).reshape(m, n, -1)
     dK = jnp.einsum("ab,bqj->aqj", R_inv, dH)
     K_norm = jnp.maximum(jnp.linalg.norm(K), jnp.finfo(T.dtype).tiny)
@@ -559,12 +581,19 @@ def _decide(finite, diverged, admissible, verdict: _Verdict, change, tol, accura
     return status.astype(jnp.int32)
 
 
-def _admissible(P, value_determined, error_estimate, rtol=ADMISSIBLE_RTOL):
+def _admissible(P, value_determined, error_estimate, rtol=ADMISSIBLE_RTOL, value_sd=None):
     """Model-free admissibility of a gain (K0, or a line search's fixed point at FIXED_POINT_RTOL): its value
-    matrix P from the data is not indefinite beyond ``rtol`` ‖P‖ (or 10× the estimated error, if larger)."""
+    matrix P from the data is not indefinite beyond ``rtol`` ‖P‖ or 10× the estimated relative error of the
+    returned gain, or, with ``value_sd`` (g ↦ the standard deviation of g · vech(P) from the data), beyond
+    10× the standard deviation of P's smallest eigenvalue, vᵀ P v to first order: data too noisy to fix the
+    sign of P say nothing about K0 (it is then their error that the status reports)."""
     P = 0.5 * (P + P.T)
-    eig = jnp.linalg.eigvalsh(P)
+    eig, vectors = jnp.linalg.eigh(P)
     margin = jnp.maximum(rtol, 10.0 * error_estimate) * jnp.max(jnp.abs(eig))
+    if value_sd is not None:
+        v = vectors[:, 0]
+        sd = value_sd(vech(jnp.outer(v, v)) * off_diagonal_weights(P.shape[-1]))  # vᵀ P v = g · vech(P)
+        margin = jnp.maximum(margin, jnp.where(jnp.isfinite(sd), 10.0 * sd, 0.0))
     return ~value_determined | (eig[0] >= -margin)
 
 
@@ -590,10 +619,13 @@ def _learn_qr(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, 
 
     K, it, change, history = _policy_iteration(step, K0, max_iters=max_iters, tol=tol, keep_history=keep_history)
     tri, theta = evaluate(K)
-    verdict, residual = _verdict_from_triangle(tri, data.delta_xx.shape[0], K, R, nv, rank_rtol, theta)
-    P0 = unvech(evaluate(K0)[1][:nv], n)
-    return _finish(data, finite, K, unvech(theta[:nv], n), P0, it, change, history, verdict, residual / tri.b_norm,
-                   R, tol, accuracy)  # fmt: skip
+    rows_used = data.delta_xx.shape[0]
+    verdict, residual = _verdict_from_triangle(tri, rows_used, K, R, nv, rank_rtol, theta)
+    tri0, theta0 = evaluate(K0)
+    residual0 = jnp.sqrt(jnp.sum((tri0.T @ (theta0 * tri0.scale) - tri0.rhs) ** 2) + tri0.residual_rest**2)
+    P0_sd = _triangle_value_sd(tri0, residual0, rows_used - theta0.size)
+    return _finish(data, finite, K, unvech(theta[:nv], n), unvech(theta0[:nv], n), P0_sd, it, change, history,
+                   verdict, residual / tri.b_norm, R, tol, accuracy)  # fmt: skip
 
 
 def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, keep_history, line_search):
@@ -618,16 +650,13 @@ def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_r
 
     K, it, change, history = _policy_iteration(step, K0, max_iters=max_iters, tol=tol, keep_history=keep_history,
                                                line_search_R=R if line_search else None)  # fmt: skip
-    tri = _triangle(top, bottom, K, R)
-    T22 = tri.T[nv:, nv:]
-    x_H = jsl.solve_triangular(T22, tri.rhs[nv:], lower=False)
-    x_D = jsl.solve_triangular(tri.T[:nv, :nv], tri.rhs[:nv] - tri.T[:nv, nv:] @ x_H, lower=False)
-    theta = jnp.concatenate([x_D, x_H]) / tri.scale
-    residual = jnp.sqrt(jnp.sum((tri.T @ (theta * tri.scale) - tri.rhs) ** 2) + tri.residual_rest**2)
+    rows_used = data.delta_xx.shape[0]
+    tri, theta, residual = _eliminated(_triangle(top, bottom, K, R), nv)
     estimate = _triangular_cond(tri.T)
-    verdict = _assess(tri.T, tri.scale, None, None, None, estimate, residual, data.delta_xx.shape[0], K, R, nv)
-    P0 = unvech(_value_block(top, bottom, K0, R), n)
-    d = jnp.abs(jnp.diag(T22))
+    verdict = _assess(tri.T, tri.scale, None, None, None, estimate, residual, rows_used, K, R, nv)
+    tri0, theta0, residual0 = _eliminated(_triangle(top, bottom, K0, R), nv)
+    P0_sd = _triangle_value_sd(tri0, residual0, rows_used - theta0.size)
+    d = jnp.abs(jnp.diag(tri.T[nv:, nv:]))
     sound = (
         (value_cond < 0.1 / rank_rtol)  # D can be eliminated
         & (jnp.min(d) > 1e3 * rank_rtol * jnp.max(d))  # the gain block's triangular solve (_solve_gain_block)
@@ -638,7 +667,8 @@ def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_r
     if line_search:  # and plain steps decide what a line search does not settle
         admissible = _admissible(P, verdict.value_determined, verdict.error_estimate, FIXED_POINT_RTOL)
         sound = sound & admissible & (change <= tol)
-    result = _finish(data, finite, K, P, P0, it, change, history, verdict, residual / tri.b_norm, R, tol, accuracy)
+    result = _finish(data, finite, K, P, unvech(theta0[:nv], n), P0_sd, it, change, history, verdict,
+                     residual / tri.b_norm, R, tol, accuracy)  # fmt: skip
     return result, sound
 
 
@@ -666,13 +696,22 @@ def _learn_svd(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol,
     theta, (M, b, c, sv, Vt, keep) = evaluate(K)
     residual = jnp.linalg.norm(M @ theta - b)
     verdict = _assess(M / c, c, sv, Vt, keep, sv[0] / sv[-1], residual, M.shape[0], K, R, nv)
-    P0 = unvech(evaluate(K0)[0][:nv], n)
-    return _finish(data, finite, K, unvech(theta[:nv], n), P0, it, change, history, verdict,
-                   residual / jnp.linalg.norm(b), R, tol, accuracy)  # fmt: skip
+    theta0, (M0, b0, c0, sv0, Vt0, keep0) = evaluate(K0)
+    sigma0 = _noise_level(jnp.linalg.norm(M0 @ theta0 - b0), M0.shape[0] - jnp.sum(keep0))
+
+    def P0_sd(g):  # Cov(θ_c) = σ² V Σ⁻² Vᵀ over the kept directions (θ = θ_c / c)
+        return sigma0 * jnp.linalg.norm(
+            jnp.where(keep0, 1.0 / jnp.where(keep0, sv0, 1.0), 0.0) * (Vt0[:, :nv] @ (g / c0[:nv]))
+        )
+
+    return _finish(data, finite, K, unvech(theta[:nv], n), unvech(theta0[:nv], n), P0_sd, it, change, history,
+                   verdict, residual / jnp.linalg.norm(b), R, tol, accuracy)  # fmt: skip
 
 
-def _finish(data, finite, K, P, P0, it, change, history, verdict: _Verdict, residual, R, tol, accuracy) -> LearnResult:
-    admissible = _admissible(P0, verdict.value_determined, verdict.error_estimate)
+def _finish(data, finite, K, P, P0, P0_sd, it, change, history, verdict: _Verdict, residual, R, tol,
+            accuracy) -> LearnResult:  # fmt: skip
+    """The LearnResult of a learned problem; K0 judged admissible from its value P0 and P0's error (``P0_sd``)."""
+    admissible = _admissible(P0, verdict.value_determined, verdict.error_estimate, value_sd=P0_sd)
     status = _decide(finite, data.max_abs_state > DIVERGENCE_LIMIT, admissible, verdict, change, tol, accuracy, K)
     bad = status == Status.NON_FINITE
     stats = LearnStats(

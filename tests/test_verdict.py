@@ -179,6 +179,35 @@ def test_an_inadmissible_k0_in_a_batch_is_judged_from_the_data():
     assert int(alone.status) == Status.CONVERGED
 
 
+def test_admissibility_is_judged_within_the_value_matrix_own_error():
+    # 24 stable 8-state, 3-input plants of two blocks (K0 = 0 admissible for every one: A - γ/2 I is Hurwitz)
+    # recorded with noise 1e-4. K0's value matrix from such data is indefinite by its own error,
+    # which can exceed the returned gain's: judged by the gain's error alone, one of them was
+    # called not-admissible. The data cannot tell, and the status must say that instead.
+    rng = np.random.default_rng(0)
+    A, B = np.zeros((24, 8, 8)), np.zeros((24, 8, 3))
+    for states, inputs in ((slice(0, 4), slice(0, 1)), (slice(4, 8), slice(1, 3))):  # two blocks of 4 states
+        for k in range(24):
+            block = rng.standard_normal((4, 4)) / 2.0
+            A[k, states, states] = block - (np.linalg.eigvals(block).real.max() - rng.uniform(-1.0, 0.0)) * np.eye(4)
+            B[k, states, inputs] = rng.standard_normal((4, inputs.stop - inputs.start))
+    gamma = rng.uniform(0.0, 1.0, 24)
+    assert np.all(np.linalg.eigvals(A - 0.5 * gamma[:, None, None] * np.eye(8)).real.max(-1) < 0)
+    noisy = rfjax.learn_lqr(A, B, np.eye(8), np.eye(3), gamma, key=KEY, measurement_noise=rfjax.MeasurementNoise(
+        1e-4, 1e-4, 1e-4))  # fmt: skip
+    status = np.asarray(noisy.status)
+    assert not np.any(status == Status.NOT_ADMISSIBLE), status
+    assert not np.any(status == Status.CONVERGED)  # the gains are far from the accuracy: ill-conditioned
+    # The same plants made unstable (A - γ/2 I with abscissa 0.1): K0 = 0 is not admissible. Where the
+    # data fix the value matrix and carry no noise, its own error is roundoff, and K0 is found out.
+    unstable = A[:8] - (np.max(np.linalg.eigvals(A[:8]).real, -1) - 0.5 * gamma[:8] - 0.1)[:, None, None] * np.eye(8)
+    exact = rfjax.learn_lqr(unstable, B[:8], np.eye(8), np.eye(3), gamma[:8], key=KEY)
+    status, determined = np.asarray(exact.status), np.asarray(exact.stats.value_determined)
+    assert determined.sum() >= 4, determined
+    assert np.all(np.isin(status[determined], [Status.NOT_ADMISSIBLE, Status.DIVERGED])), status
+    assert not np.any(status == Status.CONVERGED)
+
+
 def test_check_raises_with_the_fix_and_statuses_carry_messages():
     A = np.array([[[-1.0, 0.5], [0.0, -2.0]]] * 2)
     A[1, 0, 0] = np.inf
