@@ -406,12 +406,12 @@ def _improved_gain(bottom: _Rows, K, R):
 
 def _eliminated(tri: _Triangle, nv: int):
     """θ = (vech(D), vec(H)) from T(K) by back substitution (D eliminable, the gain block not singular), and
-    the fit's residual: ``(tri, θ, residual)``."""
+    the fit's residual: ``(θ, residual)``."""
     x_H = jsl.solve_triangular(tri.T[nv:, nv:], tri.rhs[nv:], lower=False)
     x_D = jsl.solve_triangular(tri.T[:nv, :nv], tri.rhs[:nv] - tri.T[:nv, nv:] @ x_H, lower=False)
     theta = jnp.concatenate([x_D, x_H]) / tri.scale
     residual = jnp.sqrt(jnp.sum((tri.T @ (theta * tri.scale) - tri.rhs) ** 2) + tri.residual_rest**2)
-    return tri, theta, residual
+    return theta, residual
 
 
 def _step_length(K, step, residual, curvature):
@@ -651,10 +651,12 @@ def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_r
     K, it, change, history = _policy_iteration(step, K0, max_iters=max_iters, tol=tol, keep_history=keep_history,
                                                line_search_R=R if line_search else None)  # fmt: skip
     rows_used = data.delta_xx.shape[0]
-    tri, theta, residual = _eliminated(_triangle(top, bottom, K, R), nv)
+    tri = _triangle(top, bottom, K, R)
+    theta, residual = _eliminated(tri, nv)
     estimate = _triangular_cond(tri.T)
     verdict = _assess(tri.T, tri.scale, None, None, None, estimate, residual, rows_used, K, R, nv)
-    tri0, theta0, residual0 = _eliminated(_triangle(top, bottom, K0, R), nv)
+    tri0 = _triangle(top, bottom, K0, R)
+    theta0, residual0 = _eliminated(tri0, nv)
     P0_sd = _triangle_value_sd(tri0, residual0, rows_used - theta0.size)
     d = jnp.abs(jnp.diag(tri.T[nv:, nv:]))
     sound = (
