@@ -404,14 +404,18 @@ def _improved_gain(bottom: _Rows, K, R):
     return jsl.solve_triangular(Rb[:mn, :mn], Rb[:mn, mn], lower=False) / c
 
 
+def _triangle_residual(tri: _Triangle, theta):
+    """‖M θ - b‖ of the whole problem from its triangle: the triangle's misfit and the part no θ reaches."""
+    return jnp.sqrt(jnp.sum((tri.T @ (theta * tri.scale) - tri.rhs) ** 2) + tri.residual_rest**2)
+
+
 def _eliminated(tri: _Triangle, nv: int):
     """θ = (vech(D), vec(H)) from T(K) by back substitution (D eliminable, the gain block not singular), and
     the fit's residual: ``(θ, residual)``."""
     x_H = jsl.solve_triangular(tri.T[nv:, nv:], tri.rhs[nv:], lower=False)
     x_D = jsl.solve_triangular(tri.T[:nv, :nv], tri.rhs[:nv] - tri.T[:nv, nv:] @ x_H, lower=False)
     theta = jnp.concatenate([x_D, x_H]) / tri.scale
-    residual = jnp.sqrt(jnp.sum((tri.T @ (theta * tri.scale) - tri.rhs) ** 2) + tri.residual_rest**2)
-    return theta, residual
+    return theta, _triangle_residual(tri, theta)
 
 
 def _step_length(K, step, residual, curvature):
@@ -555,7 +559,7 @@ def _assess(T, scale, sv, Vt, keep, cond, residual_norm, rows_used: int, K, R, n
 def _verdict_from_triangle(tri: _Triangle, rows_used: int, K, R, nv: int, rtol, theta) -> _Verdict:
     """_assess on T(K): triangle estimates when the estimated condition is clearly below 1/rtol, the SVD otherwise."""
     T = tri.T
-    residual = jnp.sqrt(jnp.sum((T @ (theta * tri.scale) - tri.rhs) ** 2) + tri.residual_rest**2)
+    residual = _triangle_residual(tri, theta)
     estimate = _triangular_cond(T)
 
     def by_triangle():
@@ -622,8 +626,7 @@ def _learn_qr(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, 
     rows_used = data.delta_xx.shape[0]
     verdict, residual = _verdict_from_triangle(tri, rows_used, K, R, nv, rank_rtol, theta)
     tri0, theta0 = evaluate(K0)
-    residual0 = jnp.sqrt(jnp.sum((tri0.T @ (theta0 * tri0.scale) - tri0.rhs) ** 2) + tri0.residual_rest**2)
-    P0_sd = _triangle_value_sd(tri0, residual0, rows_used - theta0.size)
+    P0_sd = _triangle_value_sd(tri0, _triangle_residual(tri0, theta0), rows_used - theta0.size)
     return _finish(data, finite, K, unvech(theta[:nv], n), unvech(theta0[:nv], n), P0_sd, it, change, history,
                    verdict, residual / tri.b_norm, R, tol, accuracy)  # fmt: skip
 

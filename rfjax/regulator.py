@@ -48,7 +48,7 @@ from .learner import (
     Status,
     _column_scale,
     _min_norm,
-    _noise_level_factor,
+    _noise_level,
     _triangular_cond,
     default_rank_rtol,
     learn,
@@ -200,7 +200,7 @@ def _sylvester_fit(delta, Izz, Izu, reduced: _Reduced, P, K, R, Q_bar, X, rtol) 
 
     w, rank, cond = jax.lax.cond(estimate < 0.1 / rtol, full_rank, by_svd)
     dof = N - rank
-    sigma = _noise_level_factor(dof) * residual / jnp.sqrt(jnp.maximum(dof, 1).astype(G.dtype))
+    sigma = _noise_level(residual, dof)
     return _Fit((w / c).reshape(n, r), rank, cond, residual / jnp.maximum(jnp.linalg.norm(b), 1e-300), sigma, T, c)
 
 
