@@ -14,6 +14,7 @@ import platform
 import time
 
 from rfjax._host import configure_threads  # noqa: E402
+from rfjax.integrators import tableau  # noqa: E402
 
 configure_threads()
 
@@ -86,18 +87,24 @@ def matmul_rate(size: int = 1024, repeats: int = 5) -> float:
     return 2.0 * size**3 / median / 1e9
 
 
-def problem_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, iterations: float, gammas: int = 1):
+def problem_flops(
+    n: int, m: int, p: int, rows: int, steps_per_interval: int, iterations: float, gammas: int = 1, integrator="gauss3"
+):
     """FLOPs of one problem, by the leading terms of what rollout.py and learner.py compute.
 
-    Collection, per RK4 step of one episode: the recurrence and its forcing 2n² + 6mn, the
-    stage states and inputs 8(n+m)(n+3m), and per γ the accumulators of the four stages
-    4(2n² + 2nm + 2pn + n). Learning, per γ: the Householder QR of the rows × c data matrix
+    Collection, per step of one episode of a method of s stages and J samples of ν a step
+    (``integrator``; RK4: s = 4, J = 3; the Gauss method of order 6: s = J = 3): the recurrence
+    and its forcing 2n² + 2Jmn, the stage states and inputs 2s(n+m)(n+Jm), and per γ the
+    accumulators of the stages s(2n² + 2nm + 2pn + n). Learning, per γ: the Householder QR of the rows × c data matrix
     (c = 2 n(n+1)/2 + mn + 1), 4 r c k - 2 (r+c) k² + 4k³/3 with k = min(r, c), then per
     iteration (and once more at the end) the QR of the (rows - n(n+1)/2) × (mn+1) reduced
     problem and its coefficient product 2 m n² (rows - n(n+1)/2).
     """
+    method = tableau(integrator)
+    s, J = method.stages, len(method.sample_times)
     nv = n * (n + 1) // 2
-    per_step = 2 * n * n + 6 * m * n + 8 * (n + m) * (n + 3 * m) + gammas * 4 * (2 * n * n + 2 * n * m + 2 * p * n + n)
+    per_step = 2 * n * n + 2 * J * m * n + 2 * s * (n + m) * (n + J * m)
+    per_step += gammas * s * (2 * n * n + 2 * n * m + 2 * p * n + n)
     collection = rows * steps_per_interval * per_step
     cols = 2 * nv + m * n + 1
     k = min(rows, cols)
@@ -108,23 +115,27 @@ def problem_flops(n: int, m: int, p: int, rows: int, steps_per_interval: int, it
     return {"collection": float(collection), "learning": float(learning), "total": float(collection + learning)}
 
 
-def decoupled_collection_flops(n: int, m: int, rows: int, steps_per_interval: int, gammas: int = 1, intervals: int = 13):
+def decoupled_collection_flops(
+    n: int, m: int, rows: int, steps_per_interval: int, gammas: int = 1, intervals: int = 13, integrator="gauss3"
+):
     """FLOPs of one block's noise-free data flown apart (rollout's ``decoupled``), by the leading terms, per row.
 
-    Per interval (a row) of S steps in sub-intervals of b (rollout._sub_interval): the forcing of
-    each sub-interval's end 6Smn and of the interval's end 2(S/b)n², the boundaries by the
+    Per interval (a row) of S steps in sub-intervals of b (rollout._sub_interval), J samples of
+    ν a step (``integrator``: 3 for RK4 and for the Gauss method of order 6): the forcing of
+    each sub-interval's end 2JSmn and of the interval's end 2(S/b)n², the boundaries by the
     convolution with the powers of Φ^S 2n² + I n² (I intervals), the sub-intervals' first
-    states by the same with Φ^b 2(S/b)n² + (S/b)²n², the step states 2Sn² + 6Sbmn; per γ the
-    steps' weighted outer products 2S d² (d = n + 3m) and their map to the integrals
+    states by the same with Φ^b 2(S/b)n² + (S/b)²n², the step states 2Sn² + 2JSbmn; per γ the
+    steps' weighted outer products 2S d² (d = n + Jm) and their map to the integrals
     2 d² (n+m)², and the cost 2n² (Ic = ⟨CᵀQC, Ixx⟩).
     """
     from rfjax.rollout import _sub_interval
 
-    S, d = steps_per_interval, n + 3 * m
-    b = _sub_interval(S, n, 3 * m)
+    J = len(tableau(integrator).sample_times)
+    S, d = steps_per_interval, n + J * m
+    b = _sub_interval(S, n, J * m)
     c = S // b
-    per_row = 6 * S * m * n + 2 * c * n * n + 2 * n * n + intervals * n * n + 2 * c * n * n + c * c * n * n
-    per_row += 2 * S * n * n + 6 * S * b * m * n
+    per_row = 2 * J * S * m * n + 2 * c * n * n + 2 * n * n + intervals * n * n + 2 * c * n * n + c * c * n * n
+    per_row += 2 * S * n * n + 2 * J * S * b * m * n
     return float(rows * (per_row + gammas * (2 * S * d * d + 2 * d * d * (n + m) ** 2 + 2 * n * n)))
 
 

@@ -219,13 +219,19 @@ def time_learner(structure, params, gamma, data_key, chunk_draws, devices, repea
 def learner_flops(structure, iterations):
     """FLOPs of one problem's collection and learning by the leading terms (bench/_common.py)."""
     if structure == "full":
-        flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval, iterations)
+        flops = _common.problem_flops(
+            20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval, iterations,
+            integrator=TRACKING_SETTINGS.integrator,
+        )  # fmt: skip
         return {"collection": flops["collection"], "learning": flops["learning"]}
     settings = CHANNEL_SETTINGS
     sizes = [len(block.states) for block in TRACKING_BLOCKS]
     return {
         "collection": sum(
-            _common.decoupled_collection_flops(n, 1, settings.rows, settings.steps_per_interval) for n in sizes
+            _common.decoupled_collection_flops(
+                n, 1, settings.rows, settings.steps_per_interval, integrator=settings.integrator
+            )
+            for n in sizes
         ),
         "learning": sum(
             _common.problem_flops(n, 1, 1, settings.rows, settings.steps_per_interval, iterations)["learning"] for n in sizes
@@ -382,7 +388,7 @@ def main(argv=None):
     if "full" in timed:
         full = timed["full"]
         flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval,
-                                      full["mean_iterations"])  # fmt: skip
+                                      full["mean_iterations"], integrator=TRACKING_SETTINGS.integrator)  # fmt: skip
         rate = _common.matmul_rate()
         result.update({
             "rfjax_s_per_problem": full["s_per_problem"],

@@ -111,7 +111,9 @@ def dimension_point(n, count, gamma, repeats, rate):
     if error > PLANT_BAR or not converged:
         raise SystemExit(f"validation failed at n = {n}: error {error:.2e}, converged {converged}")
     iterations = float(np.mean(np.asarray(result.stats.iterations)))
-    flops = _common.problem_flops(n, m, n, settings.rows, settings.steps_per_interval, iterations)
+    flops = _common.problem_flops(
+        n, m, n, settings.rows, settings.steps_per_interval, iterations, integrator=settings.integrator
+    )
     return {
         "m": m,
         "unknowns": n * (n + 1) // 2 + m * n,
@@ -175,7 +177,10 @@ def main(argv=None):
     for name, k in kernels.items():
         print(f"  {name}: {k['ms']:.3f} ms, {k['gflops']:.1f} GFLOP/s")
     out = {"environment": env, "matmul_gflops": rate, "kernels": kernels, "batch": {}, "gammas": {}, "dimension": {}}
-    tracking_flops = _common.problem_flops(20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval, 21)
+    tracking_flops = _common.problem_flops(
+        20, 4, 4, TRACKING_SETTINGS.rows, TRACKING_SETTINGS.steps_per_interval, 21,
+        integrator=TRACKING_SETTINGS.integrator,
+    )  # fmt: skip
 
     print("\nper-problem time against batch size (tracking problem, γ = 0.1)")
     print(f"{'batch':>6} {'collect ms':>11} {'learn ms':>9} {'total ms':>9} {'compile s':>10} {'RSS MB':>7}")

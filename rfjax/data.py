@@ -77,11 +77,12 @@ def rediscount(data: BellmanData, gammas) -> BellmanData:
 class DataSettings(NamedTuple):
     """How the data are collected; see :func:`rfjax.lqr.data_settings`."""
 
-    dt: float  # RK4 step [s]
-    steps_per_interval: int  # RK4 steps per interval of eq. (28); the interval is T = steps·dt
+    dt: float  # integrator step [s]
+    steps_per_interval: int  # steps per interval of eq. (28); the interval is T = steps·dt
     intervals: int  # intervals (rows) per episode
     episodes: int  # independent episodes, each from its own initial state and exploration
     noise_scale: float  # RMS of the built-in exploration on every input channel
+    integrator: str = "rk4"  # the one-step method that flies the plant (rfjax.integrators.INTEGRATORS)
 
     @property
     def interval(self) -> float:

@@ -17,6 +17,7 @@ from . import _checks
 from ._vech import vech_size
 from .blocks import check_block_gain, check_decoupled, check_partition, learn_blocks
 from .data import OMEGA_MAX, DataSettings, MeasurementNoise, Sinusoids
+from .integrators import tableau
 from .learner import DEFAULT_ACCURACY, DEFAULT_MAX_ITERS, DEFAULT_TOL, learn
 from .rollout import BUILT_IN, collect_problems
 
@@ -24,9 +25,10 @@ __all__ = ["DataSettings", "data_settings", "check_measurement_noise", "explorat
 
 # Default data settings. The RK4 error of the data scales like (ρ dt)^4, with ρ the
 # fastest rate in the loop (plant or exploration); ρ dt = 0.03 keeps the gain error
-# near 1e-8 on the project's plants. Intervals of at least 0.2 s (twice the period of
-# the fastest exploration frequency, over 2π) and at least 20 steps, and twice as many
-# rows as unknowns, keep the regressor well conditioned.
+# near 1e-8 on the project's plants (``integrator="gauss3"`` at the same dt: order 6).
+# Intervals of at least 0.2 s (twice the period of the fastest exploration frequency,
+# over 2π) and at least 20 steps, and twice as many rows as unknowns, keep the regressor
+# well conditioned.
 RATE_TIMES_DT = 0.03
 STEPS_PER_INTERVAL = 20
 MIN_INTERVAL = 2.0 / OMEGA_MAX
@@ -34,12 +36,16 @@ ROWS_PER_UNKNOWN = 2.0
 NOISE_SCALE = 1.0
 
 
-def data_settings(n: int, m: int, rate: float, *, dt=None, interval=None, intervals=None, episodes=1, noise_scale=None):
+def data_settings(
+    n: int, m: int, rate: float, *, dt=None, interval=None, intervals=None, episodes=1, noise_scale=None, integrator="rk4"
+):
     """Resolve ``None`` options into a :class:`DataSettings` for n states and m inputs.
 
     ``rate`` is the fastest rate of the loop [rad/s] (used only for the default dt);
-    ``intervals`` is the total number of rows, split evenly over the episodes.
+    ``intervals`` is the total number of rows, split evenly over the episodes;
+    ``integrator``: the one-step method that flies the plant (:data:`rfjax.integrators.INTEGRATORS`).
     """
+    tableau(integrator)  # a ValueError naming the field and the choices
     dt = _checks.positive_number("dt", dt)
     interval = _checks.positive_number("interval", interval)
     noise_scale = _checks.positive_number("noise_scale", noise_scale)
@@ -60,6 +66,7 @@ def data_settings(n: int, m: int, rate: float, *, dt=None, interval=None, interv
         intervals=math.ceil(rows / episodes),
         episodes=episodes,
         noise_scale=NOISE_SCALE if noise_scale is None else noise_scale,
+        integrator=integrator,
     )
 
 
@@ -151,6 +158,7 @@ def learn_lqr(
     return_data=False,
     blocks=None,
     line_search=False,
+    integrator="rk4",
 ):
     """Learn the discounted LQR gain of ẋ = A x + B u from data (Algorithm 1).
 
@@ -163,8 +171,10 @@ def learn_lqr(
     Hurwitz) raises for a single problem; inside a batch the learner judges it from the
     data (``not-admissible``, or ``diverged`` if the trajectory blew up).
     ``dt``, ``interval`` (seconds, a multiple of dt), ``intervals`` (total rows over all
-    episodes), ``episodes``, ``noise_scale`` (RMS of the built-in exploration): see
-    :func:`data_settings` for the defaults. ``exploration``: ``None`` (the built-in sum
+    episodes), ``episodes``, ``noise_scale`` (RMS of the built-in exploration), ``integrator``
+    (the simulator's one-step method: ``"rk4"``, or ``"gauss3"`` of order 6, whose data are
+    far more accurate at the same dt; docs/integrators.md): see :func:`data_settings` for
+    the defaults. ``exploration``: ``None`` (the built-in sum
     of sinusoids), a :class:`~rfjax.data.Sinusoids` (band, tones, amplitude per input)
     or a signal ``nu(t) -> [m]`` that JAX can trace, the same for every episode and
     problem. ``measurement_noise``: a :class:`~rfjax.data.MeasurementNoise` added to the
@@ -241,8 +251,9 @@ def learn_lqr(
     spec, rms, top_frequency = exploration_spec(exploration, m, noise_scale)
     rate = max(float(np.max(np.abs(eigenvalues), initial=0.0)), top_frequency)
     settings = data_settings(
-        size_n, size_m, rate, dt=dt, interval=interval, intervals=intervals, episodes=episodes, noise_scale=noise_scale
-    )
+        size_n, size_m, rate, dt=dt, interval=interval, intervals=intervals, episodes=episodes, noise_scale=noise_scale,
+        integrator=integrator,
+    )  # fmt: skip
     if rms is not None:
         settings = settings._replace(noise_scale=rms)
     noise = check_measurement_noise(measurement_noise, n, m, n, batch)

@@ -20,9 +20,10 @@ from .rotorcraft import RotorcraftParams, matrices
 from .tracking import PAPER_Q, PAPER_R, TRACKING_SETTINGS, collect_tracking
 
 GAMMA_START = 1.0  # [1/s] the start's discount: below every follower's γ_c (≥ 4.55 in the default study)
-# RK4 steps of 1.25 ms (intervals of 0.1 s, 30 episodes of 13): the Sylvester fits amplify the data's
-# RK4 error, which falls like dt⁴; at the tracking learner's 5 ms, Π was off by up to 3e-5 (DESIGN §7).
-REGULATOR_SETTINGS = TRACKING_SETTINGS._replace(dt=0.00125, steps_per_interval=80)
+# The tracking learner's data settings (30 episodes of 13 intervals of 0.1 s, the sixth-order Gauss method
+# in steps of 20 ms). The Sylvester fits amplify the data's integration error: with RK4 they needed steps of
+# 1.25 ms (at 5 ms Π was off by up to 6e-5); with the Gauss method Π's error is 4e-8 at most (docs/integrators.md).
+REGULATOR_SETTINGS = TRACKING_SETTINGS
 
 
 def collect_regulator(

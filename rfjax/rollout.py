@@ -5,21 +5,21 @@ The simulator knows the model (A, B, C); what it hands on is data only
 from measured signals: the state X, the input u and the output error e = C X, with
 optional measurement noise (:class:`rfjax.data.MeasurementNoise`).
 
-The integrals are accumulated with the stages of the same fixed-step RK4 that moves the
-state, i.e. exactly as RK4 would integrate the accumulators as extra ODE states (their
+The integrals are accumulated with the stages of the same fixed-step method that moves the
+state (:mod:`rfjax.integrators`: RK4, or a Gauss–Legendre method, ``DataSettings.integrator``),
+i.e. exactly as the method would integrate the accumulators as extra ODE states (their
 right-hand sides do not depend on the accumulators). A quadrature that differs from the
 integrator would leave its error in the learned gain. One trajectory serves every γ:
 only the weights e^{-γ(τ-t)} change.
 
-How, for speed: with u = K0 X + ν the RK4 step is linear in X and in ν at the step's three
-stage times, so it is applied as fixed matrices (:func:`_rk4_maps`, the RK4 formulas
-applied to unit vectors, so the same integrator to roundoff). Only X_{k+1} = Φ X_k + Γ w_k
-runs step by step, for all episodes of a problem at once; the stage states and inputs of
-the whole flight, and their weighted sums, are then a few matrix products. A plant whose
-model does not couple its blocks (the rotorcraft's four channels) is flown block by
-block (``decoupled``): each block's steps by the convolution sum with the powers of its
-own small Φ, so that no step runs in sequence, and, without measurement noise, its
-integrals from the quadratic forms of the steps' (X_k, w_k) rather than from the four
+How, for speed: with u = K0 X + ν a step is linear in X and in ν at the step's sample
+times, so it is applied as fixed matrices (:func:`rfjax.integrators.step_maps`). Only
+X_{k+1} = Φ X_k + Γ w_k runs step by step, for all episodes of a problem at once; the stage
+states and inputs of the whole flight, and their weighted sums, are then a few matrix
+products. A plant whose model does not couple its blocks (the rotorcraft's four channels)
+is flown block by block (``decoupled``): each block's steps by the convolution sum with the
+powers of its own small Φ, so that no step runs in sequence, and, without measurement
+noise, its integrals from the quadratic forms of the steps' (X_k, w_k) rather than from the
 stages of each step (:func:`_accumulated_by_steps`, the same sums to roundoff).
 
 Exploration: either the built-in sum of sinusoids (:class:`rfjax.data.Sinusoids`: each
@@ -40,14 +40,11 @@ import numpy as np
 
 from ._vech import vech, vech_outer
 from .data import N_FREQ, OMEGA_MAX, OMEGA_MIN, BellmanData, DataSettings, MeasurementNoise, Sinusoids
+from .integrators import Tableau, step_maps, tableau
 
 BUILT_IN = Sinusoids()  # the default exploration: 8 tones per input, log-spaced in [0.1, 10] rad/s
 
 __all__ = ["BellmanData", "OMEGA_MAX", "OMEGA_MIN", "collect", "collect_batch", "collect_problems", "sinusoids"]
-
-# RK4 stages: time offsets within a step (in units of h) and quadrature weights.
-_STAGE_TIME = (0.0, 0.5, 0.5, 1.0)
-_STAGE_WEIGHT = (1.0, 2.0, 2.0, 1.0)
 
 
 class Exploration(NamedTuple):
@@ -81,46 +78,31 @@ def sinusoids(key, m: int, noise_scale, n_freq: int = N_FREQ, dtype=jnp.float64,
     return Exploration(amplitude, frequency, phase)
 
 
-def _rk4_maps(A, B, K0, h):
-    """One RK4 step of Ẋ = A X + B u, u = K0 X + ν(t), as linear maps of z = [X, ν(t), ν(t+h/2), ν(t+h)].
-
-    The step is linear in z, so applying it to the unit vectors gives its matrices exactly:
-    ``step [n, n+3m]`` (z to X(t+h)) and ``stages [4(n+m), n+3m]`` (z to the four stage
-    states, then the four stage inputs u = K0 X_s + ν(t_s)). The stages are those of RK4
-    itself, so the accumulators below integrate exactly as RK4 would (module docstring).
-    """
-    n, m = B.shape
-
-    def rk4(z):
-        X, nu1, nu2, nu4 = z[:n], z[n : n + m], z[n + m : n + 2 * m], z[n + 2 * m :]
-
-        def rate(X, nu):
-            u = K0 @ X + nu
-            return A @ X + B @ u, u
-
-        k1, u1 = rate(X, nu1)
-        X2 = X + 0.5 * h * k1
-        k2, u2 = rate(X2, nu2)
-        X3 = X + 0.5 * h * k2
-        k3, u3 = rate(X3, nu2)
-        X4 = X + h * k3
-        k4, u4 = rate(X4, nu4)
-        X_next = X + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        return X_next, jnp.concatenate([X, X2, X3, X4, u1, u2, u3, u4])
-
-    return jax.vmap(rk4, out_axes=1)(jnp.eye(n + 3 * m, dtype=A.dtype))
-
-
-def _stage_weights(gamma, h, steps: int):
-    """h/6 · c_s · e^{-γ τ_s} for every stage of an interval: ``[G, steps*4]``."""
-    offsets = (jnp.arange(steps)[:, None] + jnp.asarray(_STAGE_TIME)[None, :]) * h
-    quad = (h / 6.0) * jnp.broadcast_to(jnp.asarray(_STAGE_WEIGHT), offsets.shape)
+def _stage_weights(gamma, h, steps: int, method: Tableau):
+    """h · b_s · e^{-γ τ_s} for every stage of an interval, τ_s = (k + c_s) h: ``[G, steps * stages]``."""
+    offsets = (jnp.arange(steps)[:, None] + jnp.asarray(method.c)[None, :]) * h
+    quad = h * jnp.broadcast_to(jnp.asarray(method.b), offsets.shape)
     return (quad.reshape(-1)[None, :] * jnp.exp(-gamma[:, None] * offsets.reshape(-1)[None, :])).astype(h.dtype)
+
+
+def _sample_grid(method: Tableau):
+    """Where a step's exploration samples come from: ``(q, offsets)``.
+
+    Where every sample time c_j is a multiple of 1/q (RK4: 0, 1/2, 1), the samples are those of
+    one grid of spacing h/q over the interval, shared by neighbouring steps (``offsets`` is
+    ``(0.0,)``); otherwise (the Gauss points) each step's own J samples, at k h + c_j h
+    (q = 1, ``offsets`` the c_j).
+    """
+    for q in range(1, 9):
+        if all(abs(c * q - round(c * q)) < 1e-12 for c in method.sample_times):
+            return q, (0.0,)
+    return 1, method.sample_times
 
 
 class _Tones(NamedTuple):
     """The built-in exploration of a problem's episodes as its samples need it: amplitudes, and the
-    cosines and sines of the phases φ, of ω T (an interval) and of ω h/2 (half a step), ``[E, m, tones]``.
+    cosines and sines of the phases φ, of ω T (an interval) and of ω h/q (the sample grid's spacing,
+    :func:`_sample_grid`), ``[E, m, tones]``, and of the grid's offsets ω c_j h, ``[E, m, tones, J]``.
 
     Formed for all problems before their loop (:func:`_drawn_exploration`): inside it the compiler
     fuses a sine into the products that use it, and evaluates it again for every sample."""
@@ -130,14 +112,18 @@ class _Tones(NamedTuple):
     sin_phase: jax.Array
     cos_interval: jax.Array
     sin_interval: jax.Array
-    cos_half_step: jax.Array
-    sin_half_step: jax.Array
+    cos_spacing: jax.Array
+    sin_spacing: jax.Array
+    cos_offset: jax.Array
+    sin_offset: jax.Array
 
     @classmethod
-    def of(cls, nu: Exploration, T, h) -> _Tones:
+    def of(cls, nu: Exploration, T, h, method: Tableau) -> _Tones:
+        q, offsets = _sample_grid(method)
+        within = nu.frequency[..., None] * (h * jnp.asarray(offsets, nu.frequency.dtype))
         return cls(
             nu.amplitude, jnp.cos(nu.phase), jnp.sin(nu.phase), jnp.cos(nu.frequency * T), jnp.sin(nu.frequency * T),
-            jnp.cos(nu.frequency * (0.5 * h)), jnp.sin(nu.frequency * (0.5 * h)),
+            jnp.cos(nu.frequency * (h / q)), jnp.sin(nu.frequency * (h / q)), jnp.cos(within), jnp.sin(within),
         )  # fmt: skip
 
 
@@ -153,61 +139,77 @@ def _rotations(c, s, count: int):
     return C[..., :count], S[..., :count]
 
 
-def _exploration_samples(tones: _Tones, steps: int, intervals: int):
-    """ν at t = i T + j h/2 (interval i, j = 0..2 steps) for every episode: ``[I, E, 2 steps + 1, m]``.
+def _exploration_samples(tones: _Tones, steps: int, intervals: int, method: Tableau):
+    """ν at t = i T + (k + c_j) h (interval i, step k, sample time c_j) for every episode: ``[I, E, steps, J m]``.
 
     By the addition theorem, sin(ω(iT + τ) + φ) = sin(ω iT + φ) cos(ωτ) + cos(ω iT + φ) sin(ωτ), and
-    both factors are rotations by multiples of one angle (:func:`_rotations`): three sines and
-    cosines per tone (:class:`_Tones`) instead of one per sample.
+    both factors are rotations by multiples of one angle (:func:`_rotations`), the second
+    one shifted by the grid's offsets (:func:`_sample_grid`): a few sines and cosines per tone
+    (:class:`_Tones`) instead of one per sample.
     """
+    q, offsets = _sample_grid(method)
+    on_grid = offsets == (0.0,)
     cos_iT, sin_iT = _rotations(tones.cos_interval, tones.sin_interval, intervals)  # [E, m, F, I]
     cos_phase, sin_phase = tones.cos_phase[..., None], tones.sin_phase[..., None]
     sin_start = sin_phase * cos_iT + cos_phase * sin_iT  # sin(ω iT + φ)
     cos_start = cos_phase * cos_iT - sin_phase * sin_iT
-    cos_offset, sin_offset = _rotations(tones.cos_half_step, tones.sin_half_step, 2 * steps + 1)  # [E, m, F, J]
+    last = round(max(method.sample_times) * q)
+    count = q * (steps - 1) + last + 1 if on_grid else steps
+    cos_tau, sin_tau = _rotations(tones.cos_spacing, tones.sin_spacing, count)  # [E, m, F, count]
+    if not on_grid:  # τ = k h + c_j h, flattened step-major
+        c_k, s_k = cos_tau[..., None], sin_tau[..., None]
+        c_j, s_j = tones.cos_offset[..., None, :], tones.sin_offset[..., None, :]
+        flat = c_k.shape[:3] + (-1,)
+        cos_tau, sin_tau = (c_k * c_j - s_k * s_j).reshape(flat), (s_k * c_j + c_k * s_j).reshape(flat)
     amplitude = tones.amplitude[..., None]
-    return jnp.einsum(
+    samples = jnp.einsum(
         "emfi,emfj->iejm",
         jnp.concatenate([sin_start, cos_start], axis=2),
-        jnp.concatenate([amplitude * cos_offset, amplitude * sin_offset], axis=2),
+        jnp.concatenate([amplitude * cos_tau, amplitude * sin_tau], axis=2),
     )
+    if on_grid:  # each sample time's column of the grid, every q-th point
+        first = [round(c * q) for c in method.sample_times]
+        samples = jnp.concatenate([samples[:, :, f : f + q * (steps - 1) + 1 : q] for f in first], axis=-1)
+    return samples.reshape(samples.shape[:2] + (steps, -1))
 
 
-def _signal_samples(signal, T, h, steps: int, intervals: int, episodes: int, dtype):
-    """A user's ``signal(t) -> [m]`` at the same times, the same for every episode: ``[I, E, 2 steps + 1, m]``."""
-    times = jnp.arange(intervals, dtype=dtype)[:, None] * T + 0.5 * h * jnp.arange(2 * steps + 1, dtype=dtype)[None, :]
-    values = jax.vmap(jax.vmap(signal))(times).astype(dtype)  # [I, J, m]
+def _signal_samples(signal, T, h, steps: int, intervals: int, episodes: int, sample_times, dtype):
+    """A user's ``signal(t) -> [m]`` at the same times, the same for every episode: ``[I, E, steps, J m]``."""
+    within = jnp.arange(steps, dtype=dtype)[:, None] + jnp.asarray(sample_times, dtype)[None, :]  # [S, J]
+    times = jnp.arange(intervals, dtype=dtype)[:, None, None] * T + h * within[None]
+    values = jax.vmap(jax.vmap(jax.vmap(signal)))(times).astype(dtype)  # [I, S, J, m]
+    values = values.reshape(values.shape[:2] + (-1,))
     return jnp.broadcast_to(values[:, None], (intervals, episodes) + values.shape[1:])
 
 
 def _accumulated(weights, stages, inputs, errors, Q):
-    """The interval integrals of eq. (28) from the stage samples ``[I, E, 4 steps, ·]``: Ixx, Ixu, Ic ``[G, I, E, ...]``."""
-    cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [I, E, 4 steps]
-    weighted = weights[:, None, None, :, None] * stages[None]  # [G, I, E, 4 steps, n]
+    """The interval integrals of eq. (28) from the stage samples ``[I, E, s steps, ·]``: Ixx, Ixu, Ic ``[G, I, E, ...]``."""
+    cost = jnp.sum((errors @ Q) * errors, axis=-1)  # [I, E, s steps]
+    weighted = weights[:, None, None, :, None] * stages[None]  # [G, I, E, s steps, n]
     int_xx = vech(jnp.einsum("giekx,iekz->giexz", weighted, stages))
     int_xu = jnp.einsum("giekx,ieka->giexa", weighted, inputs)
     return int_xx, int_xu, jnp.einsum("gk,iek->gie", weights, cost)
 
 
-def _accumulated_by_steps(gamma, h, stage_map, Xk, w, C, Q):
+def _accumulated_by_steps(gamma, h, stage_map, Xk, w, C, Q, method: Tableau):
     """:func:`_accumulated` of a noise-free flight, from its step states alone: Ixx, Ixu, Ic ``[G, I, E, ...]``.
 
     Every stage state and input of step k is a linear image M_s z_k of z_k = [X_k, w_k]
-    (``stage_map``), and the weight of stage s of step k is e^{-γ k h} c_s(γ), with
-    c_s(γ) = h/6 · (1, 2, 2, 1)_s · e^{-γ τ_s h}. So an interval's integrals are
-    Σ_s c_s M_s (Σ_k e^{-γ k h} z_k z_kᵀ) M_sᵀ: one weighted sum of the steps' outer products
-    (S terms, not the 4S of the stages), then a fixed map of it; and Ic = ⟨CᵀQC, Ixx⟩ since
+    (``stage_map``), and the weight of stage s of step k is e^{-γ k h} w_s(γ), with
+    w_s(γ) = h b_s e^{-γ c_s h} (the method's weights and stage times). So an interval's integrals
+    are Σ_s w_s M_s (Σ_k e^{-γ k h} z_k z_kᵀ) M_sᵀ: one weighted sum of the steps' outer products
+    (S terms, not the s·S of the stages), then a fixed map of it; and Ic = ⟨CᵀQC, Ixx⟩ since
     e = C X. The same integrals to roundoff without forming the stages. Noise on the
     stages (which are then not M_s z_k) needs :func:`_accumulated`.
     """
-    n = Xk.shape[-1]
-    m = stage_map.shape[0] // 4 - n
+    n, s = Xk.shape[-1], method.stages
+    m = stage_map.shape[0] // s - n
     steps = Xk.shape[2]
     decay = jnp.exp(-gamma[:, None] * h * jnp.arange(steps))  # [G, S]
-    per_stage = (h / 6.0) * jnp.asarray(_STAGE_WEIGHT) * jnp.exp(-gamma[:, None] * h * jnp.asarray(_STAGE_TIME))
+    per_stage = h * jnp.asarray(method.b) * jnp.exp(-gamma[:, None] * h * jnp.asarray(method.c))
     z = jnp.concatenate([Xk, w], axis=-1)  # [I, E, S, d]
     Z = jnp.einsum("gk,ieka,iekb->gieab", decay, z, z)  # [G, I, E, d, d]
-    M = jnp.concatenate([stage_map[: 4 * n].reshape(4, n, -1), stage_map[4 * n :].reshape(4, m, -1)], axis=1)
+    M = jnp.concatenate([stage_map[: s * n].reshape(s, n, -1), stage_map[s * n :].reshape(s, m, -1)], axis=1)
     operator = jnp.einsum("gs,spa,sqb->gpqab", per_stage, M, M)  # [G, n+m, n+m, d, d]
     both = jnp.einsum("gieab,gpqab->giepq", Z, operator)  # [G, I, E, n+m, n+m]: the integrals of [X; u][X; u]ᵀ
     int_xx = both[..., :n, :n]
@@ -229,16 +231,16 @@ class _Signals(NamedTuple):
 
     X_start: jax.Array  # [I, E, n]  the state at each interval's start
     X_end: jax.Array  # [I, E, n]  and at its end
-    stages: jax.Array  # [I, E, 4 steps, n]  the RK4 stage states, step-major
-    inputs: jax.Array  # [I, E, 4 steps, m]  the inputs at those stages
-    errors: jax.Array  # [I, E, 4 steps, p]  the output errors at those stages
+    stages: jax.Array  # [I, E, s steps, n]  the integrator's stage states, step-major
+    inputs: jax.Array  # [I, E, s steps, m]  the inputs at those stages
+    errors: jax.Array  # [I, E, s steps, p]  the output errors at those stages
 
 
 def _steps(step_map, X0, w):
-    """The state at every RK4 step of the flight, ``[I, E, steps, n]``, and at its end ``[E, n]``.
+    """The state at every step of the flight, ``[I, E, steps, n]``, and at its end ``[E, n]``.
 
-    ``step_map [n, n+3m]`` (of :func:`_rk4_maps`), ``X0 [E, n]``, ``w [I, E, steps, 3m]``
-    (the exploration at each step's three stage times). The recurrence
+    ``step_map [n, n+Jm]`` (of :func:`rfjax.integrators.step_maps`), ``X0 [E, n]``,
+    ``w [I, E, steps, Jm]`` (the exploration at each step's J sample times). The recurrence
     X_{k+1} = Φ X_k + Γ w_k is the only sequential part of a collection; it runs for all
     episodes at once.
     """
@@ -296,10 +298,10 @@ def _steps_by_convolution(step_map, X0, w):
     so all of them are matrix products with the powers of Φ, on three levels: the interval
     boundaries X_{i+1} = Φ^S X_i + F_i (:func:`_chained`), within each interval the
     boundaries of its sub-intervals of b steps (:func:`_sub_interval`) the same way with Φ^b,
-    and within each sub-interval its steps by one block-Toeplitz product (b·3m by b·n). The
+    and within each sub-interval its steps by one block-Toeplitz product (b·Jm by b·n). The
     powers come by doubling, so nothing runs step after step (on CPU each step of a loop
-    costs more than its small product), and the three levels cost about 3mnb + Sn²/(2b²)
-    products a step where one Toeplitz product over the interval costs 3mnS. The same
+    costs more than its small product), and the three levels cost about Jmnb + Sn²/(2b²)
+    products a step where one Toeplitz product over the interval costs JmnS. The same
     states to roundoff. Its cost grows with n², so it pays only for a plant of a few states
     (a decoupled block).
     """
@@ -308,7 +310,7 @@ def _steps_by_convolution(step_map, X0, w):
     b = _sub_interval(steps, n, width)
     Phi, Gam = step_map[:, :n], step_map[:, n:]
     powers, Phi_b = _powers(Phi, b)  # Φ^0 .. Φ^{b-1}; Φ^b
-    forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [b, 3m, n]: Φ^d Γ, transposed
+    forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [b, Jm, n]: Φ^d Γ, transposed
     toeplitz = jnp.transpose(_lower_toeplitz(forced, b), (1, 2, 0, 3)).reshape(b * width, b * n)  # [j·, k·]
     W = w.reshape(intervals, E, steps // b, b * width)  # the exploration of each sub-interval
     F_sub = jnp.moveaxis(W @ forced[::-1].reshape(b * width, n), 2, 0)  # [S/b, I, E, n]: its forcing by its end
@@ -320,34 +322,35 @@ def _steps_by_convolution(step_map, X0, w):
     return Xk.reshape(intervals, E, steps, n), X_boundary[-1]
 
 
-def _flight(A, B, K0, X0, w, dt, by_convolution: bool):
+def _flight(A, B, K0, X0, w, dt, by_convolution: bool, method: Tableau):
     """The steps of a flight (:func:`_steps`, or for a small plant :func:`_steps_by_convolution`):
     ``Xk [I, E, S, n]``, each interval's first and last state ``[I, E, n]``, the stage map of
-    :func:`_rk4_maps` and the largest |X|."""
-    step_map, stage_map = _rk4_maps(A, B, K0, dt)
+    :func:`rfjax.integrators.step_maps` and the largest |X|."""
+    step_map, stage_map = step_maps(A, B, K0, dt, method)
     Xk, X_last = (_steps_by_convolution if by_convolution else _steps)(step_map, X0, w)
     X_start = Xk[:, :, 0]
     peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
     return Xk, X_start, jnp.concatenate([X_start[1:], X_last[None]]), stage_map, peak
 
 
-def _flown(A, B, C, K0, X0, w, dt, by_convolution: bool):
+def _flown(A, B, C, K0, X0, w, dt, by_convolution: bool, method: Tableau):
     """:class:`_Signals` of a flight and its largest |X|: the steps (:func:`_flight`), then the stage
     states and inputs of every step from (X_k, w_k) by one matrix product with the stage map."""
     n, m = B.shape
-    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, by_convolution)
+    s = method.stages
+    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, by_convolution, method)
     intervals, E, steps = Xk.shape[:3]
-    Sx_t, Sw_t = stage_map[: 4 * n, :n].T, stage_map[: 4 * n, n:].T  # z -> stage states
-    Ux_t, Uw_t = stage_map[4 * n :, :n].T, stage_map[4 * n :, n:].T  # z -> stage inputs
-    stages = (Xk @ Sx_t + w @ Sw_t).reshape(intervals, E, 4 * steps, n)
-    inputs = (Xk @ Ux_t + w @ Uw_t).reshape(intervals, E, 4 * steps, m)
+    Sx_t, Sw_t = stage_map[: s * n, :n].T, stage_map[: s * n, n:].T  # z -> stage states
+    Ux_t, Uw_t = stage_map[s * n :, :n].T, stage_map[s * n :, n:].T  # z -> stage inputs
+    stages = (Xk @ Sx_t + w @ Sw_t).reshape(intervals, E, s * steps, n)
+    inputs = (Xk @ Ux_t + w @ Uw_t).reshape(intervals, E, s * steps, m)
     return _Signals(X_start, X_end, stages, inputs, stages @ C.T), peak
 
 
-def _integrated(A, B, C, Q, K0, X0, w, dt, gamma):
+def _integrated(A, B, C, Q, K0, X0, w, dt, gamma, method: Tableau):
     """The :class:`_Integrals` of a small plant's noise-free flight (:func:`_accumulated_by_steps`) and its largest |X|."""
-    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, by_convolution=True)
-    return _Integrals(X_start, X_end, *_accumulated_by_steps(gamma, dt, stage_map, Xk, w, C, Q)), peak
+    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, True, method)
+    return _Integrals(X_start, X_end, *_accumulated_by_steps(gamma, dt, stage_map, Xk, w, C, Q, method)), peak
 
 
 def _by_block(fn, A, B, C, Q, K0, X0, w, blocks):
@@ -361,7 +364,7 @@ def _by_block(fn, A, B, C, Q, K0, X0, w, blocks):
         s = np.array([blocks[k].states for k in members])
         u = np.array([blocks[k].inputs for k in members])
         o = np.array([blocks[k].outputs for k in members])
-        w_cols = np.concatenate([u, m + u, 2 * m + u], axis=1)
+        w_cols = np.concatenate([j * m + u for j in range(w.shape[-1] // m)], axis=1)  # each sample time's inputs
         group, group_peak = jax.vmap(fn)(
             A[s[:, :, None], s[:, None, :]], B[s[:, :, None], u[:, None, :]], C[o[:, :, None], s[:, None, :]],
             Q[o[:, :, None], o[:, None, :]], K0[u[:, :, None], s[:, None, :]], jnp.moveaxis(X0[:, s], 1, 0),
@@ -373,19 +376,19 @@ def _by_block(fn, A, B, C, Q, K0, X0, w, blocks):
     return outputs, peak
 
 
-def _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled):
+def _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled, method: Tableau):
     """Each block's :class:`_Signals` (without blocks, the whole plant's), and the largest |X| of the flight.
 
     Without ``decoupled`` the whole plant is flown and each block's signals are read off the
     whole flight's. With it (A, B, C and K0 known not to couple the blocks) each block is
     flown on its own part of the model (:func:`_by_block`): its steps by
-    :func:`_steps_by_convolution`, its stages from its own small RK4 maps. The same signals
+    :func:`_steps_by_convolution`, its stages from its own small step maps. The same signals
     to roundoff, without the products with the model's zeros across blocks.
     """
     if decoupled:
-        flown = partial(_flown, dt=dt, by_convolution=True)
+        flown = partial(_flown, dt=dt, by_convolution=True, method=method)
         return _by_block(lambda A, B, C, Q, K0, X0, w: flown(A, B, C, K0, X0, w), A, B, C, Q, K0, X0, w, blocks)
-    whole, peak = _flown(A, B, C, K0, X0, w, dt, by_convolution=False)
+    whole, peak = _flown(A, B, C, K0, X0, w, dt, False, method)
     if blocks is None:
         return [whole], peak
     return [
@@ -398,12 +401,14 @@ def _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled):
     ], peak
 
 
-def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
+def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int, starts_at_step: bool):
     """The measured signals with white noise (std ``noise.state [n]``, ``.input [m]``, ``.error [p]``).
 
     One draw for the whole plant, from ``key``: the boundary states from ``key`` itself, interval
     i's stage samples from ``fold_in(key, i + 1)``; each block takes its own columns, so the
-    noise is the same however the flight is split.
+    noise is the same however the flight is split. ``starts_at_step``: the method's first
+    stage is the step's start (an explicit method), so an interval's first stage sample is its
+    start state, measured once.
     """
     intervals, E, samples = signals[0].stages.shape[:3]
     dtype = signals[0].stages.dtype
@@ -422,7 +427,9 @@ def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
         std_x = noise.state[s]
         X_start = signal.X_start + std_x * boundary[:-1][..., s]
         X_end = signal.X_end + std_x * boundary[1:][..., s]
-        stages = (signal.stages + std_x * z_x[..., s]).at[:, :, 0].set(X_start)  # the interval's first sample
+        stages = signal.stages + std_x * z_x[..., s]
+        if starts_at_step:
+            stages = stages.at[:, :, 0].set(X_start)  # the interval's first sample
         out.append(
             _Signals(
                 X_start,
@@ -435,14 +442,14 @@ def _with_noise(signals, blocks, noise, key, n: int, m: int, p: int):
     return out
 
 
-def _drawn_exploration(key, noise_scale, dt, *, episodes: int, m: int, steps: int, exploration, dtype):
+def _drawn_exploration(key, noise_scale, dt, *, episodes: int, m: int, steps: int, exploration, method, dtype):
     """Episode e's built-in exploration, drawn from ``fold_in(key, e)``, as :class:`_Tones` (fields
-    ``[E, m, tones]``) for RK4 steps of ``dt`` and intervals of ``steps``; None for a user's signal."""
+    ``[E, m, tones, ...]``) for steps of ``dt`` of ``method`` and intervals of ``steps``; None for a user's signal."""
     if not isinstance(exploration, Sinusoids):
         return None
     keys = jax.vmap(lambda e: jax.random.fold_in(key, e))(jnp.arange(episodes))
     nu = jax.vmap(lambda k: sinusoids(k, m, noise_scale, exploration.tones, dtype, exploration))(keys)
-    return _Tones.of(nu, steps * dt, dt)
+    return _Tones.of(nu, steps * dt, dt, method)
 
 
 def _noise_key(key):
@@ -451,7 +458,23 @@ def _noise_key(key):
 
 
 def _episodes(
-    A, B, C, Q, K0, X0, gamma, tones, noise_key, dt, noise, steps: int, intervals: int, exploration, blocks, decoupled
+    A,
+    B,
+    C,
+    Q,
+    K0,
+    X0,
+    gamma,
+    tones,
+    noise_key,
+    dt,
+    noise,
+    steps: int,
+    intervals: int,
+    exploration,
+    blocks,
+    decoupled,
+    method: Tableau,
 ):
     """All E episodes of one problem (``X0 [E, n]``, ``tones`` of :func:`_drawn_exploration`); fields
     ``[G, E*intervals, ...]``.
@@ -466,18 +489,17 @@ def _episodes(
     n, m = B.shape
     E = X0.shape[0]
     T = steps * dt
-    if tones is not None:
-        samples = _exploration_samples(tones, steps, intervals)
+    if tones is not None:  # w [I, E, steps, J m]: the exploration at each step's J sample times
+        w = _exploration_samples(tones, steps, intervals, method)
     else:
-        samples = _signal_samples(exploration, T, dt, steps, intervals, E, A.dtype)
-    w = jnp.concatenate([samples[:, :, 0:-1:2], samples[:, :, 1::2], samples[:, :, 2::2]], axis=-1)  # [I, E, steps, 3m]
+        w = _signal_samples(exploration, T, dt, steps, intervals, E, method.sample_times, A.dtype)
     if decoupled and noise is None:
-        integrals, peak = _by_block(partial(_integrated, dt=dt, gamma=gamma), A, B, C, Q, K0, X0, w, blocks)
+        integrals, peak = _by_block(partial(_integrated, dt=dt, gamma=gamma, method=method), A, B, C, Q, K0, X0, w, blocks)
     else:
-        signals, peak = _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled)
+        signals, peak = _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled, method)
         if noise is not None:
-            signals = _with_noise(signals, blocks, noise, noise_key, n, m, C.shape[0])
-        weights = _stage_weights(gamma, dt, steps)  # [G, 4 steps]
+            signals = _with_noise(signals, blocks, noise, noise_key, n, m, C.shape[0], method.c[0] == 0.0)
+        weights = _stage_weights(gamma, dt, steps, method)  # [G, s steps]
         weights_of_block = [Q] if blocks is None else [Q[np.ix_(b.outputs, b.outputs)] for b in blocks]
         integrals = [
             _Integrals(s.X_start, s.X_end, *_accumulated(weights, s.stages, s.inputs, s.errors, Q_b))
@@ -501,19 +523,20 @@ def _check_decoupled(blocks, decoupled: bool) -> None:
         raise ValueError("decoupled: simulating blocks apart needs blocks")
 
 
-_STATIC = ("steps_per_interval", "intervals", "exploration", "blocks", "decoupled")
+_STATIC = ("steps_per_interval", "intervals", "exploration", "blocks", "decoupled", "integrator")
 
 
 @partial(jax.jit, static_argnames=_STATIC)
 def collect(
     A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN,
-    blocks=None, decoupled=False
+    blocks=None, decoupled=False, integrator="rk4"
 ) -> BellmanData:  # fmt: skip
     """Simulate Ẋ = A X + B u, u = K0 X + ν(t), from each initial state; record eq. (28)'s data.
 
     One problem: ``A [n, n]``, ``B [n, m]``, ``C [p, n]`` and ``Q [p, p]`` (the cost is
     eᵀ Q e with e = C X), ``K0 [m, n]``, ``X0 [E, n]`` (one episode each, ``intervals``
-    intervals of ``steps_per_interval`` RK4 steps of length ``dt``), ``gamma [G]``,
+    intervals of ``steps_per_interval`` steps of length ``dt`` of the one-step method
+    ``integrator``, a name of :data:`rfjax.integrators.INTEGRATORS`), ``gamma [G]``,
     ``key`` (the exploration's and the noise's seed), ``dt`` and ``noise_scale`` (the
     built-in exploration's RMS, a number or ``[m]``) and ``noise`` (a
     :class:`~rfjax.data.MeasurementNoise` or ``None``) are traced: new values do not
@@ -528,20 +551,21 @@ def collect(
     the data would not be its flight: leave it False unless the model says so.
     """
     _check_decoupled(blocks, decoupled)
+    method = tableau(integrator)
     tones = _drawn_exploration(
         key, noise_scale, dt, episodes=X0.shape[0], m=B.shape[1], steps=steps_per_interval, exploration=exploration,
-        dtype=A.dtype,
+        method=method, dtype=A.dtype,
     )  # fmt: skip
     return _episodes(
         A, B, C, Q, K0, X0, gamma, tones, _noise_key(key), dt, noise, steps_per_interval, intervals, exploration, blocks,
-        decoupled,
+        decoupled, method,
     )  # fmt: skip
 
 
 @partial(jax.jit, static_argnames=_STATIC)
 def collect_batch(
     A, B, C, Q, K0, X0, gamma, key, dt, noise_scale, noise=None, *, steps_per_interval, intervals, exploration=BUILT_IN,
-    blocks=None, decoupled=False
+    blocks=None, decoupled=False, integrator="rk4"
 ) -> BellmanData:  # fmt: skip
     """:func:`collect` for a batch of problems stacked on a leading axis of every argument.
 
@@ -549,16 +573,17 @@ def collect_batch(
     one problem after another; outputs have the leading axis in front of BellmanData's shapes.
     """
     _check_decoupled(blocks, decoupled)
+    method = tableau(integrator)
     # The explorations of every problem in one vectorised draw (on CPU the generator's loop costs
     # per call, not per number); the same numbers as one problem's own draw in collect.
     draw = partial(
         _drawn_exploration, episodes=X0.shape[1], m=B.shape[-1], steps=steps_per_interval, exploration=exploration,
-        dtype=A.dtype,
+        method=method, dtype=A.dtype,
     )  # fmt: skip
     tones = jax.vmap(draw)(key, noise_scale, dt)
     one = partial(
         _episodes, steps=steps_per_interval, intervals=intervals, exploration=exploration, blocks=blocks,
-        decoupled=decoupled,
+        decoupled=decoupled, method=method,
     )  # fmt: skip
     # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
     # CPU each keeps its working set in cache, which is faster (bench/README.md); for the
@@ -587,5 +612,5 @@ def collect_problems(
     return collect_batch(
         A, B, C, Q, K0, X0, gamma, keys, jnp.full(size, settings.dt, A.dtype), noise_scale, noise,
         steps_per_interval=settings.steps_per_interval, intervals=settings.intervals, exploration=exploration,
-        blocks=blocks, decoupled=decoupled,
+        blocks=blocks, decoupled=decoupled, integrator=settings.integrator,
     )  # fmt: skip

@@ -29,8 +29,12 @@ from .oracle import tracking_system
 from .rollout import collect_problems
 from .rotorcraft import N_INPUT, N_STATE, RotorcraftParams, matrices, validate
 
-# 30 episodes of 13 intervals of 0.1 s (20 RK4 steps of 5 ms): 390 rows for 290 unknowns.
-TRACKING_SETTINGS = DataSettings(dt=0.005, steps_per_interval=20, intervals=13, episodes=30, noise_scale=1.0)
+# 30 episodes of 13 intervals of 0.1 s: 390 rows for 290 unknowns. Each interval in 5 steps of 20 ms of the
+# sixth-order Gauss method (rfjax.integrators): gain errors against the oracle of about 1e-12 at γ = 0.1 and
+# 3e-10 at γ = 8, where 20 RK4 steps of 5 ms left 8e-9 and 2e-8 (docs/integrators.md), in a third of the time.
+TRACKING_SETTINGS = DataSettings(
+    dt=0.02, steps_per_interval=5, intervals=13, episodes=30, noise_scale=1.0, integrator="gauss3"
+)
 # The channel learner: 4 such episodes, 52 rows for the 27 unknowns of a lateral channel (14 for z and ψ); with
 # 3 (39 rows), 7 of 150 random followers were ill-conditioned at γ = 12 s⁻¹, with 4 none.
 CHANNEL_SETTINGS = TRACKING_SETTINGS._replace(episodes=4)

@@ -1,16 +1,21 @@
 """Data collection: the recorded data satisfy the Bellman equation (28) of the true model,
-and the RK4-stage quadrature agrees with an independent high-accuracy integration."""
+and the integrator's stage quadrature (RK4, Gauss–Legendre) agrees with an independent
+high-accuracy integration."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.integrate as si
 import scipy.linalg as sl
 
-from rfjax import rollout
+from rfjax import integrators, rollout
 from rfjax._vech import off_diagonal_weights, vech_indices
 
 STEPS, INTERVALS, DT = 40, 10, 0.0025  # ρ·dt ≈ 0.025 (ρ: plant and exploration rates)
+# The same intervals (0.1 s) by each method: RK4 in 40 steps, the sixth-order Gauss method in 5,
+# and the bound on the data's relative error each gives against the exact flight.
+METHODS = {"rk4": (STEPS, DT, 1e-7), "gauss3": (5, 0.02, 1e-9)}
 
 
 def plant(seed=0, n=4, m=2):
@@ -23,20 +28,22 @@ def plant(seed=0, n=4, m=2):
     return A, B, C, Q, K0
 
 
-def run(A, B, C, Q, K0, gammas, episodes=2):
+def run(A, B, C, Q, K0, gammas, episodes=2, integrator="rk4"):
+    steps, dt, _ = METHODS[integrator]
     X0 = jax.random.normal(jax.random.PRNGKey(5), (episodes, A.shape[0]))
     data = rollout.collect(
-        A, B, C, Q, K0, X0, jnp.asarray(gammas), jax.random.PRNGKey(9), DT, 0.7,
-        steps_per_interval=STEPS, intervals=INTERVALS,
+        A, B, C, Q, K0, X0, jnp.asarray(gammas), jax.random.PRNGKey(9), dt, 0.7,
+        steps_per_interval=steps, intervals=INTERVALS, integrator=integrator,
     )  # fmt: skip
     return data, X0
 
 
-def test_data_satisfy_the_bellman_equation_of_the_true_model():
+@pytest.mark.parametrize("integrator", METHODS)
+def test_data_satisfy_the_bellman_equation_of_the_true_model(integrator):
     A, B, C, Q, K0 = plant()
     R = np.diag([1.0, 0.5])
     gammas = [0.0, 0.4, 1.5]
-    data, _ = run(A, B, C, Q, K0, gammas)
+    data, _ = run(A, B, C, Q, K0, gammas, integrator=integrator)
     n = A.shape[0]
     w2 = off_diagonal_weights(n)
     rows, cols = vech_indices(n)
@@ -51,17 +58,19 @@ def test_data_satisfy_the_bellman_equation_of_the_true_model():
         lhs += 2 * np.einsum("iqa,aq->i", data.int_xu[j], H) - 2 * np.einsum("ap,ipq,aq->i", K0, Ixx, H)
         rhs = -data.int_cost[j] - np.einsum("ipq,pq->i", Ixx, K0.T @ R @ K0)
         scale = np.abs(data.int_cost[j]) + np.abs(lhs)
-        assert np.max(np.abs(lhs - rhs) / scale) < 1e-8
+        assert np.max(np.abs(lhs - rhs) / scale) < METHODS[integrator][2] / 10
 
 
-def test_quadrature_matches_independent_integration():
+@pytest.mark.parametrize("integrator", METHODS)
+def test_quadrature_matches_independent_integration(integrator):
     A, B, C, Q, K0 = plant(1)
     gammas = [0.0, 0.8]
-    data, X0 = run(A, B, C, Q, K0, gammas, episodes=1)
+    data, X0 = run(A, B, C, Q, K0, gammas, episodes=1, integrator=integrator)
     n, m = B.shape
     nu = rollout.sinusoids(jax.random.fold_in(jax.random.PRNGKey(9), 0), m, 0.7)
     amp, freq, phase = (np.asarray(x) for x in nu)
-    T = STEPS * DT
+    steps, dt, rtol = METHODS[integrator]
+    T = steps * dt
 
     def rhs(t, z, t0, gamma):
         X = z[:n]
@@ -80,11 +89,11 @@ def test_quadrature_matches_independent_integration():
             z = sol.y[:, -1]
             X_end = z[:n]
             nv = n * (n + 1) // 2
-            np.testing.assert_allclose(data.int_xx[j, i], z[n : n + nv], rtol=1e-7, atol=1e-10)
-            np.testing.assert_allclose(data.int_xu[j, i].ravel(), z[n + nv : -1], rtol=1e-7, atol=1e-10)
-            np.testing.assert_allclose(data.int_cost[j, i], z[-1], rtol=1e-7)
+            np.testing.assert_allclose(data.int_xx[j, i], z[n : n + nv], rtol=rtol, atol=1e-3 * rtol)
+            np.testing.assert_allclose(data.int_xu[j, i].ravel(), z[n + nv : -1], rtol=rtol, atol=1e-3 * rtol)
+            np.testing.assert_allclose(data.int_cost[j, i], z[-1], rtol=rtol)
             delta = np.exp(-gamma * T) * np.outer(X_end, X_end) - np.outer(X, X)
-            np.testing.assert_allclose(data.delta_xx[j, i], delta[np.triu_indices(n)], rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(data.delta_xx[j, i], delta[np.triu_indices(n)], rtol=10 * rtol, atol=1e-2 * rtol)
             X = X_end
 
 
@@ -129,25 +138,30 @@ def test_rotations_by_doubling_match_the_sines_of_the_multiples():
         np.testing.assert_allclose(S, np.sin(angle[:, None] * k), rtol=0, atol=5e-12)
 
 
-def test_exploration_samples_are_the_signal_at_the_stage_times():
-    # Three sines and cosines per tone (_Tones), the samples from their rotations: the signal
-    # ν_e(t) of each episode at t = i T + j h/2, over 150 intervals.
+@pytest.mark.parametrize("integrator", ["rk4", "gauss2", "gauss3"])
+def test_exploration_samples_are_the_signal_at_the_stage_times(integrator):
+    # A few sines and cosines per tone (_Tones), the samples from their rotations: the signal
+    # ν_e(t) of each episode at t = i T + (k + c_j) h, every step k and sample time c_j of the
+    # method (RK4's from a grid of half steps, the Gauss points each step's own), over 150 intervals.
+    method = integrators.tableau(integrator)
     steps, intervals, h = 20, 150, 0.005
     keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(3), e))(jnp.arange(3))
     nu = jax.vmap(lambda k: rollout.sinusoids(k, 2, jnp.array([0.7, 1.3])))(keys)
-    samples = rollout._exploration_samples(rollout._Tones.of(nu, steps * h, h), steps, intervals)
-    t = np.arange(intervals)[:, None] * steps * h + 0.5 * h * np.arange(2 * steps + 1)[None, :]
+    samples = rollout._exploration_samples(rollout._Tones.of(nu, steps * h, h, method), steps, intervals, method)
+    within = np.arange(steps)[:, None] + np.asarray(method.sample_times)[None, :]  # [S, J]
+    t = np.arange(intervals)[:, None, None] * steps * h + h * within[None]
     amp, freq, phase = (np.asarray(x) for x in nu)  # [E, m, tones]
-    direct = np.einsum("emf,ijemf->iejm", amp, np.sin(freq * t[:, :, None, None, None] + phase))
-    assert samples.shape == (intervals, 3, 2 * steps + 1, 2)
-    np.testing.assert_allclose(samples, direct, rtol=0, atol=1e-12)
+    direct = np.einsum("emf,iskemf->ieskm", amp, np.sin(freq * t[..., None, None, None] + phase))
+    J = len(method.sample_times)
+    assert samples.shape == (intervals, 3, steps, J * 2)
+    np.testing.assert_allclose(samples, direct.reshape(intervals, 3, steps, J * 2), rtol=0, atol=1e-12)
 
 
 def test_steps_by_convolution_match_the_recurrence():
     # A small plant's steps on three levels (intervals, sub-intervals, steps), against the
     # step-by-step recurrence: S of one step, prime, a square, the defaults' 20, the regulator's 80.
     A, B, _, _, K0 = plant(3)
-    step_map, _ = rollout._rk4_maps(jnp.asarray(A), jnp.asarray(B), jnp.asarray(K0), DT)
+    step_map, _ = integrators.step_maps(jnp.asarray(A), jnp.asarray(B), jnp.asarray(K0), DT, integrators.RK4)
     rng = np.random.default_rng(11)
     X0 = rng.normal(size=(2, A.shape[0]))
     for steps, sub in ((1, 1), (7, 1), (16, 2), (20, 2), (80, 4)):

@@ -123,8 +123,9 @@ OPTIONS = [
     Option("process_id", int, None, "with --distributed and no launcher: this process's index, 0 .. N-1", _optional_count),
     Option("q_weight", float, DEFAULTS.q_weight, "output-error weight, Q = q_weight * I4", positive_float),
     Option("r_weight", float, DEFAULTS.r_weight, "input weight, R = r_weight * I4", positive_float),
-    Option("dt", float, DEFAULTS.dt, "RK4 step of the data collection [s]", positive_float),
-    Option("steps_per_interval", int, DEFAULTS.steps_per_interval, "RK4 steps per interval of eq. (28)", positive_int),
+    Option("dt", float, DEFAULTS.dt, "integrator step of the data collection [s]", positive_float),
+    Option("steps_per_interval", int, DEFAULTS.steps_per_interval, "steps per interval of eq. (28)", positive_int),
+    Option("integrator", str, DEFAULTS.integrator, "the data's one-step method: gauss3, gauss2 or rk4", _text),
     Option("intervals", int, DEFAULTS.intervals, "intervals (rows) per episode", positive_int),
     Option(
         "learner",
@@ -146,7 +147,7 @@ OPTIONS = [
         "regulator",
         bool,
         DEFAULTS.regulator,
-        "also learn each follower's output regulator from a flight of its own, against the oracle (0.13-0.3 s a follower)",
+        "also learn each follower's output regulator from a flight of its own (30 episodes), against the oracle",
         _boolean,
     ),
     Option(

@@ -393,13 +393,16 @@ def make_summary(s: Scenario, values, results: Results, figures, stages) -> dict
             "Q": float(s.Q[0, 0]),  # Q = 100 I and R = I, recorded by their weights
             "R": float(s.R[0, 0]),
             "options": {k: v for k, v in values.items()},
-            "dt_s": DT,
+            "flight_dt_s": DT,
+            "data_dt_s": TRACKING_SETTINGS.dt,
+            "data_integrator": TRACKING_SETTINGS.integrator,
             "interval_s": TRACKING_SETTINGS.interval,
             "single_flight_rows": r.single_info["rows"],
             "learned_regulator_data": {
                 "episodes": REGULATOR_SETTINGS.episodes,
                 "intervals": REGULATOR_SETTINGS.intervals,
                 "dt_s": REGULATOR_SETTINGS.dt,
+                "integrator": REGULATOR_SETTINGS.integrator,
                 "gamma_start": GAMMA_START,
             },
         },

@@ -20,9 +20,9 @@ from rfjax.rotorcraft import N_INPUT, N_STATE
 from rfjax.tracking import PAPER_Q, PAPER_R, STRUCTURES, TRACKING_SETTINGS, default_settings
 
 # Fixed numerics of the scenario (DESIGN §2): the data of rfjax.tracking.TRACKING_SETTINGS
-# (RK4 steps of 5 ms, intervals of eq. (28) of 0.1 s, episodes of 13 intervals), with the
-# several-episode mode's number of episodes and the exploration as options.
-DT = TRACKING_SETTINGS.dt  # RK4 step [s], learning and flight
+# (intervals of eq. (28) of 0.1 s in 5 steps of the sixth-order Gauss method, episodes of 13
+# intervals), with the several-episode mode's number of episodes and the exploration as options.
+DT = 0.005  # RK4 step of the formation's flight [s] (rfjax.flight), at most; MAX_RATE_TIMES_DT can shorten it
 RECORD_EVERY = 10  # flight samples every 50 ms
 MAX_RATE_TIMES_DT = 0.1  # flight RK4: fastest closed-loop rate times step; 0.05 for the default gains
 RMS_WINDOW = 5.0  # [s] the RMS position error is taken over the last 5 s

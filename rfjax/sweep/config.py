@@ -8,6 +8,7 @@ import json
 from typing import NamedTuple
 
 from .._defaults import GAMMA_MAX
+from ..integrators import INTEGRATORS
 from ..learner import DEFAULT_MAX_ITERS, DEFAULT_TOL
 from ..tracking import DISCOUNT_DATA, PAPER_Q, PAPER_R, STRUCTURES, TRACKING_SETTINGS, default_settings, problem_sizes
 
@@ -38,6 +39,7 @@ class Shape(NamedTuple):
     learner: str = "channels"  # "channels" (four decoupled channels) or "full" (the 290-unknown problem)
     regulator: bool = False  # learn each follower's output regulator too (its own data, rfjax.regulator)
     discount_data: str = "rediscounted"  # every γ from the data at the smallest γ, or "recorded" at each
+    integrator: str = TRACKING_SETTINGS.integrator  # the one-step method of the data (rfjax.integrators)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,8 +63,11 @@ class SweepConfig:
     learner: str = "channels"  # structure of the learner: see rfjax.tracking.learn_tracking
     regulator: bool = False  # also learn each follower's output regulator from its own data (costly)
     discount_data: str = "rediscounted"  # see rfjax.tracking.learn_tracking
+    integrator: str = TRACKING_SETTINGS.integrator  # the one-step method that flies the data: rfjax.integrators
 
     def __post_init__(self):
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"--integrator: must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
         if self.discount_data not in DISCOUNT_DATA:
             raise ValueError(f"--discount-data: must be one of {', '.join(DISCOUNT_DATA)}, got {self.discount_data!r}")
         if self.learner not in STRUCTURES:
@@ -82,7 +87,7 @@ class SweepConfig:
     def shape(self) -> Shape:
         return Shape(
             self.followers, self.steps_per_interval, self.intervals, self.episodes, self.max_iters, self.learner,
-            self.regulator, self.discount_data,
+            self.regulator, self.discount_data, self.integrator,
         )  # fmt: skip
 
     def as_dict(self) -> dict:

@@ -127,7 +127,7 @@ def learn_draw(draw, k_params, k_data, gammas, Q, R, dt, noise_scale, tol, *, sh
     system = oracle.tracking_system(A, B, C, Q)
     k_x0, k_noise = jax.random.split(jax.random.fold_in(k_data, draw))
     K0 = jnp.zeros((N_INPUT, n))
-    settings = DataSettings(dt, shape.steps_per_interval, shape.intervals, E, noise_scale)
+    settings = DataSettings(dt, shape.steps_per_interval, shape.intervals, E, noise_scale, shape.integrator)
     blocks = TRACKING_BLOCKS if shape.learner == "channels" else None
     recorded = recorded_discounts(gammas, shape.discount_data)
     data = collect_problems(
@@ -270,7 +270,7 @@ def _regulator_fields(draw, k_data, params, system, Q, R, noise_scale, tol, shap
     names = ("regulator_gain_error", "regulator_pi_error", "regulator_gamma_error", "regulator_bias")
     if not shape.regulator:
         return {name: jnp.full(F, jnp.nan) for name in names} | {"regulator_status": jnp.full(F, -1, jnp.int32)}
-    settings = REGULATOR_SETTINGS._replace(noise_scale=noise_scale)
+    settings = REGULATOR_SETTINGS._replace(noise_scale=noise_scale)  # its own steps, whatever the sweep's
     n = N_STATE + N_REF
     k_x0, k_noise = jax.random.split(regulator_key(k_data, draw))  # as collect_regulator splits its key
     data = collect_problems(
