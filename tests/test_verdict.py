@@ -64,6 +64,16 @@ def test_the_error_estimate_tracks_the_true_error(family_rows):
     assert np.all((ratio > 1 / 30) & (ratio < 30)), ratio
 
 
+def test_the_family_redraws_a_plant_whose_truth_the_oracle_cannot_give():
+    # Seed 5's 12-state "ample" family drew a single-input plant (problem 15) whose CARE has
+    # ‖P‖ ≈ 4e10, with no solution the oracle accepts (scipy's own residual is 4e-7 of its
+    # terms): its K0 came out NaN and the learner refused the family. It is drawn again.
+    f = verdict_study.family(5, 12, "ample", 20)
+    K_true = np.asarray(rfjax.discounted_lqr(f.A, f.B, np.eye(12), f.R, f.gamma)[1])
+    assert np.all(np.isfinite(f.K0)) and np.all(np.isfinite(K_true))
+    assert np.all(np.max(np.linalg.eigvals(f.A + f.B @ f.K0).real, axis=-1) < 0)
+
+
 def test_random_plants_with_short_windows_are_not_converged_when_wrong():
     # The issue's first case: 24 random 5-state, 2-input plants, K0 an LQR gain of the plant,
     # 2.4 s of data at dt = 2 ms. Several of these used to come back converged, rank 25/25,

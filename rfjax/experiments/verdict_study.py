@@ -32,6 +32,7 @@ WINDOWS = {
 }
 NOISE_LEVELS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2)
 STATES = (2, 4, 6, 9, 12)
+REDRAWS = 20  # rounds of drawing again the plants whose truth the oracle cannot give (see family)
 
 
 class Family(NamedTuple):
@@ -42,6 +43,7 @@ class Family(NamedTuple):
     R: np.ndarray  # [count, m, m]
     K0: np.ndarray  # [count, m, n]
     gamma: np.ndarray  # [count]
+    K_true: np.ndarray  # [count, m, n]  the oracle's gain for Q = I at gamma: the truth
     noise: np.ndarray  # [count]  standard deviation on every recorded signal
     intervals: int
     episodes: int
@@ -49,11 +51,37 @@ class Family(NamedTuple):
 
 
 def family(seed: int, n: int, window: str, count: int, noise_levels=NOISE_LEVELS) -> Family:
-    """``count`` random problems with n states; the noise levels cycle over the batch."""
+    """``count`` random problems with n states; the noise levels cycle over the batch.
+
+    A plant whose truth the oracle cannot give (its CARE, for K0 or for the learned
+    problem, has no accurate solution: a nearly uncontrollable direction makes ‖P‖ ~ 1e10)
+    is drawn again, after every other draw, so a family that needs no redraw is what it was.
+    """
     import rfjax
 
     rng = np.random.default_rng([seed, n, list(WINDOWS).index(window)])
     m = int(rng.integers(1, min(3, n) + 1))
+    A, B, R, K0 = _plants(rng, n, m, count)
+    gamma = rng.uniform(0.0, 1.0, count)
+    for _ in range(REDRAWS):
+        truth = np.asarray(rfjax.discounted_lqr(A, B, np.eye(n), R, gamma)[1])
+        unsolved = ~np.all(np.isfinite(K0), axis=(-2, -1)) | ~np.all(np.isfinite(truth), axis=(-2, -1))
+        if not unsolved.any():
+            break
+        A[unsolved], B[unsolved], R[unsolved], K0[unsolved] = _plants(rng, n, m, int(unsolved.sum()))
+    else:
+        raise RuntimeError(f"verdict family (seed {seed}, n {n}, {window}): no solvable plant in {REDRAWS} redraws")
+    noise = np.resize(np.asarray(noise_levels, float), count)
+    factor, episodes, interval = WINDOWS[window]
+    unknowns = n * (n + 1) // 2 + m * n
+    return Family(A, B, R, K0, gamma, truth, noise, max(episodes, int(np.ceil(factor * unknowns))), episodes, interval)
+
+
+def _plants(rng, n: int, m: int, count: int):
+    """``count`` random plants ``(A, B, R, K0)``: open-loop abscissa in [-1, 0.5], and K0 the LQR gain of a
+    model 20 % off where that stabilises the plant, the plant's own LQR gain otherwise (NaN where none is found)."""
+    import rfjax
+
     A = rng.normal(size=(count, n, n)) / np.sqrt(n)
     shift = np.max(np.linalg.eigvals(A).real, axis=-1) - rng.uniform(-0.5, 1.0, count)  # abscissa in [-1, 0.5]
     A -= shift[:, None, None] * np.eye(n)
@@ -61,16 +89,13 @@ def family(seed: int, n: int, window: str, count: int, noise_levels=NOISE_LEVELS
     R = np.stack([np.diag(rng.uniform(0.5, 2.0, m)) for _ in range(count)])
     # K0: the LQR gain of a model 20 % off, as a user without the model might have it.
     wrong = A * (1.0 + 0.2 * rng.standard_normal(A.shape))
-    K0 = np.asarray(rfjax.discounted_lqr(wrong, B, 10.0 * np.eye(n), R, 0.0)[1])
+    undiscounted = np.zeros(count)  # an array γ, as the truth's: one compiled program for both
+    K0 = np.asarray(rfjax.discounted_lqr(wrong, B, 10.0 * np.eye(n), R, undiscounted)[1])
     finite = np.all(np.isfinite(K0), axis=(-2, -1))
     K0 = np.where(finite[:, None, None], K0, 0.0)
     stable = finite & (np.max(np.linalg.eigvals(A + B @ K0).real, axis=-1) < 0)
-    K0 = np.where(stable[:, None, None], K0, np.asarray(rfjax.discounted_lqr(A, B, 10.0 * np.eye(n), R, 0.0)[1]))
-    gamma = rng.uniform(0.0, 1.0, count)
-    noise = np.resize(np.asarray(noise_levels, float), count)
-    factor, episodes, interval = WINDOWS[window]
-    unknowns = n * (n + 1) // 2 + m * n
-    return Family(A, B, R, K0, gamma, noise, max(episodes, int(np.ceil(factor * unknowns))), episodes, interval)
+    own = np.asarray(rfjax.discounted_lqr(A, B, 10.0 * np.eye(n), R, undiscounted)[1])
+    return A, B, R, np.where(stable[:, None, None], K0, own)
 
 
 def numpy_rank_cond(M: np.ndarray) -> tuple[int, float]:
@@ -113,8 +138,7 @@ def evaluate(f: Family, key, method: str = "qr") -> list[dict]:
         f.A, f.B, Q, f.R, f.gamma, key=key, K0=f.K0, intervals=f.intervals, episodes=f.episodes, interval=f.interval,
         measurement_noise=noise, method=method, return_data=True,
     )  # fmt: skip
-    K_true = np.asarray(rfjax.discounted_lqr(f.A, f.B, Q, f.R, f.gamma)[1])
-    error = np.asarray(rfjax.oracle.gain_error(result.K, K_true))
+    error = np.asarray(rfjax.oracle.gain_error(result.K, f.K_true))
     ranks, conds = numpy_verdicts(data, result.K, f.R)
     rows = []
     for i in range(count):
@@ -148,9 +172,10 @@ def run_family(seed: int = 0, count: int = 20, states=STATES, windows=tuple(WIND
         for w, window in enumerate(windows):
             for row in evaluate(family(seed, n, window, count), jax.random.PRNGKey(1000 * n + w)):
                 rows.append({"window": window, **row})
-            # Every group has shapes of its own: its compiled programs are not needed again, and
-            # each keeps memory maps (a process may hold 65 530 of them, vm.max_map_count).
-            jax.clear_caches()
+        # The windows of one size share the oracle's compiled programs (a third of a group's
+        # compile time); the next size needs none of them, and each keeps memory maps (a
+        # process may hold 65 530 of them, vm.max_map_count).
+        jax.clear_caches()
     return rows
 
 
