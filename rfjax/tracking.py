@@ -35,8 +35,9 @@ from .rotorcraft import N_INPUT, N_STATE, RotorcraftParams, matrices, validate
 TRACKING_SETTINGS = DataSettings(
     dt=0.02, steps_per_interval=5, intervals=13, episodes=30, noise_scale=1.0, integrator="gauss3"
 )
-# The channel learner: 4 such episodes, 52 rows for the 27 unknowns of a lateral channel (14 for z and ψ); with
-# 3 (39 rows), 7 of 150 random followers were ill-conditioned at γ = 12 s⁻¹, with 4 none.
+# The channel learner: 4 such episodes, 52 rows for the 27 unknowns of a lateral channel (14 for z and ψ). With
+# 3 (39 rows) every gain is fixed, but 10-70x less accurately at γ ≤ 3 s⁻¹, and at γ = 32 s⁻¹ 48 of 150 random
+# followers were ill-conditioned, against 4 with 4 episodes (docs/channels.md).
 CHANNEL_SETTINGS = TRACKING_SETTINGS._replace(episodes=4)
 PAPER_Q = 100.0 * np.eye(4)
 PAPER_R = np.eye(4)
