@@ -20,7 +20,10 @@ products. A plant whose model does not couple its blocks (the rotorcraft's four 
 is flown block by block (``decoupled``): each block's steps by the convolution sum with the
 powers of its own small Φ, so that no step runs in sequence, and, without measurement
 noise, its integrals from the quadratic forms of the steps' (X_k, w_k) rather than from the
-stages of each step (:func:`_accumulated_by_steps`, the same sums to roundoff).
+stages of each step (:func:`_accumulated_by_steps`, the same sums to roundoff). What depends
+on the model alone (the step maps, the powers of Φ and their kernels: :func:`_model_maps`) is
+computed for a whole batch before its loop over problems, a few batched operations instead
+of a few dozen small ones inside each problem.
 
 Exploration: either the built-in sum of sinusoids (:class:`rfjax.data.Sinusoids`: each
 input channel gets ν_j(t) = a_j Σ_k sin(ω_jk t + φ_jk), its tones drawn per episode from
@@ -273,15 +276,23 @@ def _lower_toeplitz(powers, count: int):
     return jnp.where((lag >= 0)[:, :, None, None], powers[np.maximum(lag, 0)], 0.0)
 
 
-def _chained(T, X0, F):
-    """The states X_c = T^c X_0 + Σ_{j<c} T^{c-1-j} F_j (c = 0 … count) of a chain of equal segments with
-    transition ``T [n, n]`` and forcing ``F [count, ..., n]`` (what each segment adds by its end), from
-    ``X0 [..., n]``: ``[count + 1, ..., n]``, by the powers of T (no segment after another)."""
-    count = F.shape[0]
-    powers, _ = _powers(T, count + 1)  # T^0 .. T^count
-    return jnp.einsum("...x,cyx->c...y", X0, powers) + jnp.einsum(
-        "j...x,cjyx->c...y", F, _lower_toeplitz(powers, count + 1)[:, :count]
-    )
+class _Chain(NamedTuple):
+    """The kernel of a chain of ``count`` equal segments with transition T (:func:`_chained`)."""
+
+    powers: jax.Array  # [count + 1, n, n]: T^0 … T^count
+    kernel: jax.Array  # [count + 1, count, n, n]: the lower Toeplitz kernel of the forcing
+
+
+def _chain(T, count: int) -> _Chain:
+    powers, _ = _powers(T, count + 1)
+    return _Chain(powers, _lower_toeplitz(powers, count + 1)[:, :count])
+
+
+def _chained(chain: _Chain, X0, F):
+    """The states X_c = T^c X_0 + Σ_{j<c} T^{c-1-j} F_j (c = 0 … count) of a chain of equal segments
+    (``chain`` of :func:`_chain`) with forcing ``F [count, ..., n]`` (what each segment adds by its end),
+    from ``X0 [..., n]``: ``[count + 1, ..., n]``, by the powers of T (no segment after another)."""
+    return jnp.einsum("...x,cyx->c...y", X0, chain.powers) + jnp.einsum("j...x,cjyx->c...y", F, chain.kernel)
 
 
 def _sub_interval(steps: int, n: int, width: int) -> int:
@@ -291,54 +302,89 @@ def _sub_interval(steps: int, n: int, width: int) -> int:
     return min((b for b in range(1, steps + 1) if steps % b == 0), key=lambda b: width * n * b + steps * n * n / (2 * b * b))
 
 
-def _steps_by_convolution(step_map, X0, w):
-    """:func:`_steps` by the convolution sum, for a small plant: X_{i,k} = Φ^k X_i + Σ_{j<k} Φ^{k-1-j} Γ w_{i,j}.
+class _Convolution(NamedTuple):
+    """What :func:`_steps_by_convolution` needs of the model for a flight of I intervals of S steps, in
+    sub-intervals of b steps: the powers of Φ and their kernels on its three levels."""
 
-    Every state is a linear image of an earlier state and the exploration samples between,
-    so all of them are matrix products with the powers of Φ, on three levels: the interval
-    boundaries X_{i+1} = Φ^S X_i + F_i (:func:`_chained`), within each interval the
-    boundaries of its sub-intervals of b steps (:func:`_sub_interval`) the same way with Φ^b,
-    and within each sub-interval its steps by one block-Toeplitz product (b·Jm by b·n). The
-    powers come by doubling, so nothing runs step after step (on CPU each step of a loop
-    costs more than its small product), and the three levels cost about Jmnb + Sn²/(2b²)
-    products a step where one Toeplitz product over the interval costs JmnS. The same
-    states to roundoff. Its cost grows with n², so it pays only for a plant of a few states
-    (a decoupled block).
-    """
-    n = X0.shape[-1]
-    intervals, E, steps, width = w.shape
+    powers: jax.Array  # [b, n, n]: Φ^0 … Φ^{b-1}
+    toeplitz: jax.Array  # [b Jm, b n]: a sub-interval's steps from its exploration
+    forcing: jax.Array  # [b Jm, n]: a sub-interval's forcing by its end from its exploration
+    carried: jax.Array  # [S/b, n, n]: (Φ^b)^{S/b-1} … (Φ^b)^0, each sub-interval's forcing carried to the interval's end
+    sub_intervals: _Chain  # Φ^b, S/b segments
+    intervals: _Chain  # Φ^S, I segments
+
+
+def _convolution(step_map, steps: int, intervals: int) -> _Convolution:
+    """The :class:`_Convolution` of ``step_map [n, n + Jm]`` (of :func:`rfjax.integrators.step_maps`)."""
+    n = step_map.shape[0]
+    width = step_map.shape[1] - n
     b = _sub_interval(steps, n, width)
     Phi, Gam = step_map[:, :n], step_map[:, n:]
     powers, Phi_b = _powers(Phi, b)  # Φ^0 .. Φ^{b-1}; Φ^b
     forced = jnp.swapaxes(powers @ Gam, -1, -2)  # [b, Jm, n]: Φ^d Γ, transposed
     toeplitz = jnp.transpose(_lower_toeplitz(forced, b), (1, 2, 0, 3)).reshape(b * width, b * n)  # [j·, k·]
-    W = w.reshape(intervals, E, steps // b, b * width)  # the exploration of each sub-interval
-    F_sub = jnp.moveaxis(W @ forced[::-1].reshape(b * width, n), 2, 0)  # [S/b, I, E, n]: its forcing by its end
     sub_powers, Phi_interval = _powers(Phi_b, steps // b)  # (Φ^b)^0 .. (Φ^b)^{S/b - 1}; Φ^S
-    F_interval = jnp.einsum("ciex,cyx->iey", F_sub, sub_powers[::-1])  # [I, E, n]: the interval's forcing by its end
-    X_boundary = _chained(Phi_interval, X0, F_interval)  # [I + 1, E, n]
-    Y = jnp.moveaxis(_chained(Phi_b, X_boundary[:-1], F_sub)[:-1], 0, 2)  # [I, E, S/b, n]: the sub-intervals' first states
-    Xk = jnp.einsum("iecx,ryx->iecry", Y, powers) + (W @ toeplitz).reshape(intervals, E, steps // b, b, n)
+    return _Convolution(
+        powers, toeplitz, forced[::-1].reshape(b * width, n), sub_powers[::-1], _chain(Phi_b, steps // b),
+        _chain(Phi_interval, intervals),
+    )  # fmt: skip
+
+
+def _steps_by_convolution(conv: _Convolution, X0, w):
+    """:func:`_steps` by the convolution sum, for a small plant: X_{i,k} = Φ^k X_i + Σ_{j<k} Φ^{k-1-j} Γ w_{i,j}.
+
+    Every state is a linear image of an earlier state and the exploration samples between,
+    so all of them are matrix products with the powers of Φ (``conv``, of :func:`_convolution`),
+    on three levels: the interval boundaries X_{i+1} = Φ^S X_i + F_i (:func:`_chained`), within
+    each interval the boundaries of its sub-intervals of b steps (:func:`_sub_interval`) the
+    same way with Φ^b, and within each sub-interval its steps by one block-Toeplitz product
+    (b·Jm by b·n). The powers come by doubling, so nothing runs step after step (on CPU each
+    step of a loop costs more than its small product), and the three levels cost about
+    Jmnb + Sn²/(2b²) products a step where one Toeplitz product over the interval costs JmnS.
+    The same states to roundoff. Its cost grows with n², so it pays only for a plant of a few
+    states (a decoupled block).
+    """
+    n = X0.shape[-1]
+    intervals, E, steps, width = w.shape
+    b = conv.powers.shape[0]
+    W = w.reshape(intervals, E, steps // b, b * width)  # the exploration of each sub-interval
+    F_sub = jnp.moveaxis(W @ conv.forcing, 2, 0)  # [S/b, I, E, n]: its forcing by its end
+    F_interval = jnp.einsum("ciex,cyx->iey", F_sub, conv.carried)  # [I, E, n]: the interval's forcing by its end
+    X_boundary = _chained(conv.intervals, X0, F_interval)  # [I + 1, E, n]
+    # [I, E, S/b, n]: the sub-intervals' first states
+    Y = jnp.moveaxis(_chained(conv.sub_intervals, X_boundary[:-1], F_sub)[:-1], 0, 2)
+    Xk = jnp.einsum("iecx,ryx->iecry", Y, conv.powers) + (W @ conv.toeplitz).reshape(intervals, E, steps // b, b, n)
     return Xk.reshape(intervals, E, steps, n), X_boundary[-1]
 
 
-def _flight(A, B, K0, X0, w, dt, by_convolution: bool, method: Tableau):
-    """The steps of a flight (:func:`_steps`, or for a small plant :func:`_steps_by_convolution`):
-    ``Xk [I, E, S, n]``, each interval's first and last state ``[I, E, n]``, the stage map of
-    :func:`rfjax.integrators.step_maps` and the largest |X|."""
-    step_map, stage_map = step_maps(A, B, K0, dt, method)
-    Xk, X_last = (_steps_by_convolution if by_convolution else _steps)(step_map, X0, w)
+class _Maps(NamedTuple):
+    """What a flight needs of the model (:func:`_model_maps`)."""
+
+    step: jax.Array  # [n, n + Jm]: z = [X_k, w_k] to X_{k+1} (rfjax.integrators.step_maps)
+    stages: jax.Array  # [s (n + m), n + Jm]: z to the stage states and inputs
+    convolution: _Convolution | None  # for a block flown by the convolution sum
+
+
+def _flight(maps: _Maps, X0, w):
+    """The steps of a flight (by :func:`_steps_by_convolution` where ``maps`` has its kernels, by
+    :func:`_steps` otherwise): ``Xk [I, E, S, n]``, each interval's first and last state ``[I, E, n]``
+    and the largest |X|."""
+    if maps.convolution is None:
+        Xk, X_last = _steps(maps.step, X0, w)
+    else:
+        Xk, X_last = _steps_by_convolution(maps.convolution, X0, w)
     X_start = Xk[:, :, 0]
     peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
-    return Xk, X_start, jnp.concatenate([X_start[1:], X_last[None]]), stage_map, peak
+    return Xk, X_start, jnp.concatenate([X_start[1:], X_last[None]]), peak
 
 
-def _flown(A, B, C, K0, X0, w, dt, by_convolution: bool, method: Tableau):
+def _flown(maps: _Maps, C, X0, w, method: Tableau):
     """:class:`_Signals` of a flight and its largest |X|: the steps (:func:`_flight`), then the stage
     states and inputs of every step from (X_k, w_k) by one matrix product with the stage map."""
-    n, m = B.shape
-    s = method.stages
-    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, by_convolution, method)
+    stage_map = maps.stages
+    n, s = X0.shape[-1], method.stages
+    m = stage_map.shape[0] // s - n
+    Xk, X_start, X_end, peak = _flight(maps, X0, w)
     intervals, E, steps = Xk.shape[:3]
     Sx_t, Sw_t = stage_map[: s * n, :n].T, stage_map[: s * n, n:].T  # z -> stage states
     Ux_t, Uw_t = stage_map[s * n :, :n].T, stage_map[s * n :, n:].T  # z -> stage inputs
@@ -347,27 +393,60 @@ def _flown(A, B, C, K0, X0, w, dt, by_convolution: bool, method: Tableau):
     return _Signals(X_start, X_end, stages, inputs, stages @ C.T), peak
 
 
-def _integrated(A, B, C, Q, K0, X0, w, dt, gamma, method: Tableau):
+def _integrated(maps: _Maps, C, Q, X0, w, dt, gamma, method: Tableau):
     """The :class:`_Integrals` of a small plant's noise-free flight (:func:`_accumulated_by_steps`) and its largest |X|."""
-    Xk, X_start, X_end, stage_map, peak = _flight(A, B, K0, X0, w, dt, True, method)
-    return _Integrals(X_start, X_end, *_accumulated_by_steps(gamma, dt, stage_map, Xk, w, C, Q, method)), peak
+    Xk, X_start, X_end, peak = _flight(maps, X0, w)
+    return _Integrals(X_start, X_end, *_accumulated_by_steps(gamma, dt, maps.stages, Xk, w, C, Q, method)), peak
 
 
-def _by_block(fn, A, B, C, Q, K0, X0, w, blocks):
-    """``fn(A, B, C, Q, K0, X0, w)`` of each block's own part of the model, blocks of one shape as
-    one vectorised call: the per-block outputs, and the largest of the peaks ``fn`` returns."""
-    m = B.shape[1]
-    outputs, peak = [None] * len(blocks), 0.0
+def _groups(blocks) -> list[list[int]]:
+    """The blocks of one shape (states, inputs, outputs), in order of first appearance: one vectorised call each."""
     shapes = [(len(b.states), len(b.inputs), len(b.outputs)) for b in blocks]
-    for shape in dict.fromkeys(shapes):
-        members = [k for k, sh in enumerate(shapes) if sh == shape]
-        s = np.array([blocks[k].states for k in members])
-        u = np.array([blocks[k].inputs for k in members])
-        o = np.array([blocks[k].outputs for k in members])
+    return [[k for k, sh in enumerate(shapes) if sh == shape] for shape in dict.fromkeys(shapes)]
+
+
+def _indices(blocks, members, field: str) -> np.ndarray:
+    """``[members, size]``: each member block's indices of ``field`` (states, inputs or outputs)."""
+    return np.array([getattr(blocks[k], field) for k in members])
+
+
+def _model_maps(A, B, K0, dt, blocks, decoupled: bool, method: Tableau, steps: int, intervals: int):
+    """The :class:`_Maps` of a flight of ``intervals`` intervals of ``steps`` steps: the whole plant's, or
+    with ``decoupled`` one per group of like blocks (:func:`_groups`), stacked ``[members, ...]``, each
+    block's from its own part of the model, with its convolution kernels (:func:`_convolution`).
+
+    They depend on the model and dt alone, so a batch computes them for all its problems
+    before the loop over problems (:func:`collect_batch`): a few batched operations, not a
+    few dozen small ones (factorisations, powers) inside every problem's step.
+    """
+    if not decoupled:
+        return _Maps(*step_maps(A, B, K0, dt, method), None)
+
+    def block_maps(A, B, K0):
+        step, stages = step_maps(A, B, K0, dt, method)
+        return _Maps(step, stages, _convolution(step, steps, intervals))
+
+    maps = []
+    for members in _groups(blocks):
+        s, u = _indices(blocks, members, "states"), _indices(blocks, members, "inputs")
+        maps.append(
+            jax.vmap(block_maps)(
+                A[s[:, :, None], s[:, None, :]], B[s[:, :, None], u[:, None, :]], K0[u[:, :, None], s[:, None, :]]
+            )
+        )
+    return maps
+
+
+def _by_block(fn, maps, C, Q, X0, w, m: int, blocks):
+    """``fn(maps, C, Q, X0, w)`` of each block, with its own step maps (``maps`` of :func:`_model_maps`)
+    and its own part of C, Q, X0 and of the exploration ``w`` (of ``m`` inputs), blocks of one shape as
+    one vectorised call: the per-block outputs, and the largest of the peaks ``fn`` returns."""
+    outputs, peak = [None] * len(blocks), 0.0
+    for group_maps, members in zip(maps, _groups(blocks)):
+        s, u, o = (_indices(blocks, members, field) for field in ("states", "inputs", "outputs"))
         w_cols = np.concatenate([j * m + u for j in range(w.shape[-1] // m)], axis=1)  # each sample time's inputs
         group, group_peak = jax.vmap(fn)(
-            A[s[:, :, None], s[:, None, :]], B[s[:, :, None], u[:, None, :]], C[o[:, :, None], s[:, None, :]],
-            Q[o[:, :, None], o[:, None, :]], K0[u[:, :, None], s[:, None, :]], jnp.moveaxis(X0[:, s], 1, 0),
+            group_maps, C[o[:, :, None], s[:, None, :]], Q[o[:, :, None], o[:, None, :]], jnp.moveaxis(X0[:, s], 1, 0),
             jnp.moveaxis(w[..., w_cols], -2, 0),
         )  # fmt: skip
         for j, k in enumerate(members):
@@ -376,19 +455,18 @@ def _by_block(fn, A, B, C, Q, K0, X0, w, blocks):
     return outputs, peak
 
 
-def _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled, method: Tableau):
+def _block_signals(maps, C, Q, X0, w, m: int, blocks, decoupled, method: Tableau):
     """Each block's :class:`_Signals` (without blocks, the whole plant's), and the largest |X| of the flight.
 
     Without ``decoupled`` the whole plant is flown and each block's signals are read off the
     whole flight's. With it (A, B, C and K0 known not to couple the blocks) each block is
-    flown on its own part of the model (:func:`_by_block`): its steps by
+    flown with its own step maps (:func:`_by_block`): its steps by
     :func:`_steps_by_convolution`, its stages from its own small step maps. The same signals
     to roundoff, without the products with the model's zeros across blocks.
     """
     if decoupled:
-        flown = partial(_flown, dt=dt, by_convolution=True, method=method)
-        return _by_block(lambda A, B, C, Q, K0, X0, w: flown(A, B, C, K0, X0, w), A, B, C, Q, K0, X0, w, blocks)
-    whole, peak = _flown(A, B, C, K0, X0, w, dt, False, method)
+        return _by_block(lambda maps, C, Q, X0, w: _flown(maps, C, X0, w, method), maps, C, Q, X0, w, m, blocks)
+    whole, peak = _flown(maps, C, X0, w, method)
     if blocks is None:
         return [whole], peak
     return [
@@ -458,11 +536,9 @@ def _noise_key(key):
 
 
 def _episodes(
-    A,
-    B,
+    maps,
     C,
     Q,
-    K0,
     X0,
     gamma,
     tones,
@@ -476,8 +552,8 @@ def _episodes(
     decoupled,
     method: Tableau,
 ):
-    """All E episodes of one problem (``X0 [E, n]``, ``tones`` of :func:`_drawn_exploration`); fields
-    ``[G, E*intervals, ...]``.
+    """All E episodes of one problem (``X0 [E, n]``, ``maps`` of :func:`_model_maps`, ``tones`` of
+    :func:`_drawn_exploration`); fields ``[G, E*intervals, ...]``.
 
     The flight (:func:`_block_signals`), then the accumulators of the whole flight by
     batched products over the stages (:func:`_accumulated`): a few large operations, not a
@@ -486,17 +562,18 @@ def _episodes(
     :class:`~rfjax.data.Block`), each block's data are recorded from its own signals: a
     tuple of BellmanData, one per block.
     """
-    n, m = B.shape
-    E = X0.shape[0]
+    E, n = X0.shape
     T = steps * dt
     if tones is not None:  # w [I, E, steps, J m]: the exploration at each step's J sample times
         w = _exploration_samples(tones, steps, intervals, method)
     else:
-        w = _signal_samples(exploration, T, dt, steps, intervals, E, method.sample_times, A.dtype)
+        w = _signal_samples(exploration, T, dt, steps, intervals, E, method.sample_times, X0.dtype)
+    m = w.shape[-1] // len(method.sample_times)
     if decoupled and noise is None:
-        integrals, peak = _by_block(partial(_integrated, dt=dt, gamma=gamma, method=method), A, B, C, Q, K0, X0, w, blocks)
+        integrated = partial(_integrated, dt=dt, gamma=gamma, method=method)
+        integrals, peak = _by_block(integrated, maps, C, Q, X0, w, m, blocks)
     else:
-        signals, peak = _block_signals(A, B, C, Q, K0, X0, w, dt, blocks, decoupled, method)
+        signals, peak = _block_signals(maps, C, Q, X0, w, m, blocks, decoupled, method)
         if noise is not None:
             signals = _with_noise(signals, blocks, noise, noise_key, n, m, C.shape[0], method.c[0] == 0.0)
         weights = _stage_weights(gamma, dt, steps, method)  # [G, s steps]
@@ -556,8 +633,9 @@ def collect(
         key, noise_scale, dt, episodes=X0.shape[0], m=B.shape[1], steps=steps_per_interval, exploration=exploration,
         method=method, dtype=A.dtype,
     )  # fmt: skip
+    maps = _model_maps(A, B, K0, dt, blocks, decoupled, method, steps_per_interval, intervals)
     return _episodes(
-        A, B, C, Q, K0, X0, gamma, tones, _noise_key(key), dt, noise, steps_per_interval, intervals, exploration, blocks,
+        maps, C, Q, X0, gamma, tones, _noise_key(key), dt, noise, steps_per_interval, intervals, exploration, blocks,
         decoupled, method,
     )  # fmt: skip
 
@@ -581,14 +659,19 @@ def collect_batch(
         method=method, dtype=A.dtype,
     )  # fmt: skip
     tones = jax.vmap(draw)(key, noise_scale, dt)
+    model_maps = partial(
+        _model_maps, blocks=blocks, decoupled=decoupled, method=method, steps=steps_per_interval, intervals=intervals
+    )
+    maps = jax.vmap(model_maps)(A, B, K0, dt)
     one = partial(
         _episodes, steps=steps_per_interval, intervals=intervals, exploration=exploration, blocks=blocks,
         decoupled=decoupled, method=method,
     )  # fmt: skip
     # One problem at a time (its episodes batched) rather than one vmapped batch of all: on
     # CPU each keeps its working set in cache, which is faster (bench/README.md); for the
-    # channels' data (4 episodes, blocks), vmapped batches of 4 to 250 were no faster.
-    return jax.lax.map(lambda args: one(*args), (A, B, C, Q, K0, X0, gamma, tones, jax.vmap(_noise_key)(key), dt, noise))
+    # channels' data (4 episodes, blocks), vmapped batches of 4 to 250 were no faster. The
+    # step maps, from the model alone, are computed for all problems above.
+    return jax.lax.map(lambda args: one(*args), (maps, C, Q, X0, gamma, tones, jax.vmap(_noise_key)(key), dt, noise))
 
 
 def collect_problems(

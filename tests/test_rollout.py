@@ -167,7 +167,8 @@ def test_steps_by_convolution_match_the_recurrence():
     for steps, sub in ((1, 1), (7, 1), (16, 2), (20, 2), (80, 4)):
         assert rollout._sub_interval(steps, A.shape[0], 3 * B.shape[1]) == sub
         w = rng.normal(size=(6, 2, steps, 3 * B.shape[1]))
-        ours, last = rollout._steps_by_convolution(step_map, jnp.asarray(X0), jnp.asarray(w))
+        conv = rollout._convolution(step_map, steps, w.shape[0])
+        ours, last = rollout._steps_by_convolution(conv, jnp.asarray(X0), jnp.asarray(w))
         theirs, last_theirs = rollout._steps(step_map, jnp.asarray(X0), jnp.asarray(w))
         scale = np.max(np.abs(theirs))
         assert np.max(np.abs(ours - theirs)) < 1e-13 * scale, steps
