@@ -23,7 +23,8 @@ noise, its integrals from the quadratic forms of the steps' (X_k, w_k) rather th
 stages of each step (:func:`_accumulated_by_steps`, the same sums to roundoff). What depends
 on the model alone (the step maps, the powers of Φ and their kernels: :func:`_model_maps`) is
 computed for a whole batch before its loop over problems, a few batched operations instead
-of a few dozen small ones inside each problem.
+of a few dozen small ones inside each problem, while the kernels' memory stays small
+(:data:`HOISTED_KERNEL_BYTES`).
 
 Exploration: either the built-in sum of sinusoids (:class:`rfjax.data.Sinusoids`: each
 input channel gets ν_j(t) = a_j Σ_k sin(ω_jk t + φ_jk), its tones drawn per episode from
@@ -362,29 +363,31 @@ class _Maps(NamedTuple):
 
     step: jax.Array  # [n, n + Jm]: z = [X_k, w_k] to X_{k+1} (rfjax.integrators.step_maps)
     stages: jax.Array  # [s (n + m), n + Jm]: z to the stage states and inputs
-    convolution: _Convolution | None  # for a block flown by the convolution sum
+    convolution: _Convolution | None  # a decoupled block's kernels, where computed before the loop (_model_maps)
 
 
-def _flight(maps: _Maps, X0, w):
-    """The steps of a flight (by :func:`_steps_by_convolution` where ``maps`` has its kernels, by
-    :func:`_steps` otherwise): ``Xk [I, E, S, n]``, each interval's first and last state ``[I, E, n]``
-    and the largest |X|."""
-    if maps.convolution is None:
+def _flight(maps: _Maps, X0, w, by_convolution: bool):
+    """The steps of a flight (:func:`_steps`, or for a small plant :func:`_steps_by_convolution`, with the
+    kernels of ``maps`` or, where it has none, its own): ``Xk [I, E, S, n]``, each interval's first and
+    last state ``[I, E, n]`` and the largest |X|."""
+    if not by_convolution:
         Xk, X_last = _steps(maps.step, X0, w)
     else:
-        Xk, X_last = _steps_by_convolution(maps.convolution, X0, w)
+        conv = maps.convolution
+        conv = _convolution(maps.step, w.shape[2], w.shape[0]) if conv is None else conv
+        Xk, X_last = _steps_by_convolution(conv, X0, w)
     X_start = Xk[:, :, 0]
     peak = jnp.maximum(jnp.max(jnp.abs(Xk)), jnp.max(jnp.abs(X_last)))
     return Xk, X_start, jnp.concatenate([X_start[1:], X_last[None]]), peak
 
 
-def _flown(maps: _Maps, C, X0, w, method: Tableau):
+def _flown(maps: _Maps, C, X0, w, by_convolution: bool, method: Tableau):
     """:class:`_Signals` of a flight and its largest |X|: the steps (:func:`_flight`), then the stage
     states and inputs of every step from (X_k, w_k) by one matrix product with the stage map."""
     stage_map = maps.stages
     n, s = X0.shape[-1], method.stages
     m = stage_map.shape[0] // s - n
-    Xk, X_start, X_end, peak = _flight(maps, X0, w)
+    Xk, X_start, X_end, peak = _flight(maps, X0, w, by_convolution)
     intervals, E, steps = Xk.shape[:3]
     Sx_t, Sw_t = stage_map[: s * n, :n].T, stage_map[: s * n, n:].T  # z -> stage states
     Ux_t, Uw_t = stage_map[s * n :, :n].T, stage_map[s * n :, n:].T  # z -> stage inputs
@@ -395,7 +398,7 @@ def _flown(maps: _Maps, C, X0, w, method: Tableau):
 
 def _integrated(maps: _Maps, C, Q, X0, w, dt, gamma, method: Tableau):
     """The :class:`_Integrals` of a small plant's noise-free flight (:func:`_accumulated_by_steps`) and its largest |X|."""
-    Xk, X_start, X_end, peak = _flight(maps, X0, w)
+    Xk, X_start, X_end, peak = _flight(maps, X0, w, True)
     return _Integrals(X_start, X_end, *_accumulated_by_steps(gamma, dt, maps.stages, Xk, w, C, Q, method)), peak
 
 
@@ -410,21 +413,21 @@ def _indices(blocks, members, field: str) -> np.ndarray:
     return np.array([getattr(blocks[k], field) for k in members])
 
 
-def _model_maps(A, B, K0, dt, blocks, decoupled: bool, method: Tableau, steps: int, intervals: int):
+def _model_maps(A, B, K0, dt, blocks, decoupled: bool, method: Tableau, steps: int, intervals: int, kernels: bool):
     """The :class:`_Maps` of a flight of ``intervals`` intervals of ``steps`` steps: the whole plant's, or
     with ``decoupled`` one per group of like blocks (:func:`_groups`), stacked ``[members, ...]``, each
-    block's from its own part of the model, with its convolution kernels (:func:`_convolution`).
+    block's from its own part of the model, with (``kernels``) its convolution kernels (:func:`_convolution`).
 
     They depend on the model and dt alone, so a batch computes them for all its problems
     before the loop over problems (:func:`collect_batch`): a few batched operations, not a
-    few dozen small ones (factorisations, powers) inside every problem's step.
+    few dozen small ones (factorisations, powers) inside every problem's flight.
     """
     if not decoupled:
         return _Maps(*step_maps(A, B, K0, dt, method), None)
 
     def block_maps(A, B, K0):
         step, stages = step_maps(A, B, K0, dt, method)
-        return _Maps(step, stages, _convolution(step, steps, intervals))
+        return _Maps(step, stages, _convolution(step, steps, intervals) if kernels else None)
 
     maps = []
     for members in _groups(blocks):
@@ -435,6 +438,22 @@ def _model_maps(A, B, K0, dt, blocks, decoupled: bool, method: Tableau, steps: i
             )
         )
     return maps
+
+
+HOISTED_KERNEL_BYTES = 1 << 27  # the most memory a batch's convolution kernels take when computed before its loop
+
+
+def _kernel_bytes(blocks, steps: int, intervals: int, method: Tableau) -> int:
+    """The bytes of one problem's convolution kernels (:func:`_convolution`), every block's, in float64."""
+    J = len(method.sample_times)
+    total = 0
+    for b in blocks:
+        n, m = len(b.states), len(b.inputs)
+        shapes = jax.eval_shape(
+            lambda S: _convolution(S, steps, intervals), jax.ShapeDtypeStruct((n, n + J * m), jnp.float64)
+        )
+        total += sum(8 * int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+    return total
 
 
 def _by_block(fn, maps, C, Q, X0, w, m: int, blocks):
@@ -465,8 +484,8 @@ def _block_signals(maps, C, Q, X0, w, m: int, blocks, decoupled, method: Tableau
     to roundoff, without the products with the model's zeros across blocks.
     """
     if decoupled:
-        return _by_block(lambda maps, C, Q, X0, w: _flown(maps, C, X0, w, method), maps, C, Q, X0, w, m, blocks)
-    whole, peak = _flown(maps, C, X0, w, method)
+        return _by_block(lambda maps, C, Q, X0, w: _flown(maps, C, X0, w, True, method), maps, C, Q, X0, w, m, blocks)
+    whole, peak = _flown(maps, C, X0, w, False, method)
     if blocks is None:
         return [whole], peak
     return [
@@ -633,7 +652,7 @@ def collect(
         key, noise_scale, dt, episodes=X0.shape[0], m=B.shape[1], steps=steps_per_interval, exploration=exploration,
         method=method, dtype=A.dtype,
     )  # fmt: skip
-    maps = _model_maps(A, B, K0, dt, blocks, decoupled, method, steps_per_interval, intervals)
+    maps = _model_maps(A, B, K0, dt, blocks, decoupled, method, steps_per_interval, intervals, kernels=True)
     return _episodes(
         maps, C, Q, X0, gamma, tones, _noise_key(key), dt, noise, steps_per_interval, intervals, exploration, blocks,
         decoupled, method,
@@ -659,9 +678,15 @@ def collect_batch(
         method=method, dtype=A.dtype,
     )  # fmt: skip
     tones = jax.vmap(draw)(key, noise_scale, dt)
-    model_maps = partial(
-        _model_maps, blocks=blocks, decoupled=decoupled, method=method, steps=steps_per_interval, intervals=intervals
+    # The kernels grow with the intervals squared (a 60 s flight's take 0.3 GB a problem): the
+    # batch's are computed before the loop only while they are small, each problem's in it otherwise.
+    kernels = (
+        decoupled and X0.shape[0] * _kernel_bytes(blocks, steps_per_interval, intervals, method) <= HOISTED_KERNEL_BYTES
     )
+    model_maps = partial(
+        _model_maps, blocks=blocks, decoupled=decoupled, method=method, steps=steps_per_interval, intervals=intervals,
+        kernels=kernels,
+    )  # fmt: skip
     maps = jax.vmap(model_maps)(A, B, K0, dt)
     one = partial(
         _episodes, steps=steps_per_interval, intervals=intervals, exploration=exploration, blocks=blocks,

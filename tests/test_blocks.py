@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg as sl
 
 import rfjax
-from rfjax import oracle, rotorcraft
+from rfjax import oracle, rollout, rotorcraft
 from rfjax.blocks import check_partition
 from rfjax.data import Block
 from rfjax.learner import Status
@@ -151,6 +151,38 @@ def test_blocks_flown_apart_record_the_data_of_the_whole_flight():
             np.testing.assert_allclose(ours.max_abs_state, theirs.max_abs_state, rtol=1e-12)
     with pytest.raises(ValueError, match="decoupled: simulating blocks apart needs blocks"):
         collect_problems(*args, jax.random.PRNGKey(3), settings, decoupled=True)
+
+
+def test_a_batch_computes_its_kernels_before_its_loop_only_while_they_are_small(monkeypatch):
+    # A batch's convolution kernels (rollout._model_maps) are computed before its loop over
+    # problems while they fit in rollout.HOISTED_KERNEL_BYTES, inside it otherwise (they grow
+    # with the intervals squared: 0.3 GB a problem for the paper's 60 s flight). The data are the
+    # same bit for bit either way, and the byte count is that of the kernels themselves.
+    rng = np.random.default_rng(3)
+    A, B, blocks = _block_plant(rng, (3, 2, 2), (1, 1, 1))
+    n, m = B.shape
+    blocks = check_partition(blocks, n, m)
+    count, settings = 3, rfjax.lqr.data_settings(n, m, 3.0, intervals=9, episodes=2, integrator="gauss3")
+    args = [np.broadcast_to(x, (count,) + x.shape) for x in (A, B, np.eye(n), np.eye(n), np.zeros((m, n)))]
+    args += [rng.normal(size=(count, settings.episodes, n)), np.full((count, 2), (0.3, 2.0))]
+    method = rfjax.integrators.tableau(settings.integrator)
+    per_problem = rollout._kernel_bytes(blocks, settings.steps_per_interval, settings.intervals, method)
+    J = len(method.sample_times)
+    kernels = [
+        rollout._convolution(jnp.zeros((len(b.states), len(b.states) + J * len(b.inputs))), settings.steps_per_interval,
+                             settings.intervals)
+        for b in blocks
+    ]  # fmt: skip
+    assert per_problem == sum(x.nbytes for x in jax.tree.leaves(kernels))
+    data = {}
+    for limit in (rollout.HOISTED_KERNEL_BYTES, 0):
+        assert (count * per_problem <= limit) == (limit > 0)
+        monkeypatch.setattr(rollout, "HOISTED_KERNEL_BYTES", limit)
+        jax.clear_caches()  # the limit is read when collect_batch is traced
+        data[limit] = collect_problems(*args, jax.random.PRNGKey(3), settings, blocks=blocks, decoupled=True)
+    for ours, theirs in zip(*data.values()):
+        for field in ("delta_xx", "int_xx", "int_xu", "int_cost", "max_abs_state"):
+            np.testing.assert_array_equal(getattr(ours, field), getattr(theirs, field))
 
 
 def test_warm_start_along_the_grid_reaches_the_same_gains_in_fewer_iterations():
