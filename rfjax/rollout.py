@@ -413,6 +413,11 @@ def _indices(blocks, members, field: str) -> np.ndarray:
     return np.array([getattr(blocks[k], field) for k in members])
 
 
+def _parts(M, rows: np.ndarray, cols: np.ndarray):
+    """Each member block's part of ``M``: ``[members, rows, cols]`` from ``rows``, ``cols`` of :func:`_indices`."""
+    return M[rows[:, :, None], cols[:, None, :]]
+
+
 def _model_maps(A, B, K0, dt, blocks, decoupled: bool, method: Tableau, steps: int, intervals: int, kernels: bool):
     """The :class:`_Maps` of a flight of ``intervals`` intervals of ``steps`` steps: the whole plant's, or
     with ``decoupled`` one per group of like blocks (:func:`_groups`), stacked ``[members, ...]``, each
@@ -432,11 +437,7 @@ def _model_maps(A, B, K0, dt, blocks, decoupled: bool, method: Tableau, steps: i
     maps = []
     for members in _groups(blocks):
         s, u = _indices(blocks, members, "states"), _indices(blocks, members, "inputs")
-        maps.append(
-            jax.vmap(block_maps)(
-                A[s[:, :, None], s[:, None, :]], B[s[:, :, None], u[:, None, :]], K0[u[:, :, None], s[:, None, :]]
-            )
-        )
+        maps.append(jax.vmap(block_maps)(_parts(A, s, s), _parts(B, s, u), _parts(K0, u, s)))
     return maps
 
 
@@ -465,7 +466,7 @@ def _by_block(fn, maps, C, Q, X0, w, m: int, blocks):
         s, u, o = (_indices(blocks, members, field) for field in ("states", "inputs", "outputs"))
         w_cols = np.concatenate([j * m + u for j in range(w.shape[-1] // m)], axis=1)  # each sample time's inputs
         group, group_peak = jax.vmap(fn)(
-            group_maps, C[o[:, :, None], s[:, None, :]], Q[o[:, :, None], o[:, None, :]], jnp.moveaxis(X0[:, s], 1, 0),
+            group_maps, _parts(C, o, s), _parts(Q, o, o), jnp.moveaxis(X0[:, s], 1, 0),
             jnp.moveaxis(w[..., w_cols], -2, 0),
         )  # fmt: skip
         for j, k in enumerate(members):
@@ -479,8 +480,8 @@ def _block_signals(maps, C, Q, X0, w, m: int, blocks, decoupled, method: Tableau
 
     Without ``decoupled`` the whole plant is flown and each block's signals are read off the
     whole flight's. With it (A, B, C and K0 known not to couple the blocks) each block is
-    flown with its own step maps (:func:`_by_block`): its steps by
-    :func:`_steps_by_convolution`, its stages from its own small step maps. The same signals
+    flown on its own (:func:`_by_block`): its steps by :func:`_steps_by_convolution`, its
+    stages from its own small step maps. The same signals
     to roundoff, without the products with the model's zeros across blocks.
     """
     if decoupled:
