@@ -4,7 +4,8 @@ Side by side, in one run, on the same problems:
 
 1. rfjax: data collection, learning and the stability check of A + B K_f, for the whole
    batch, in fixed-size chunks of draws (the last one padded, so nothing recompiles),
-   spread over ``--devices`` CPU devices (default one per core), one host thread each;
+   spread over ``--devices`` CPU devices (default one per core), one host thread each,
+   which dispatches a chunk before it fetches the last one's results;
    with each learner of ``--learners``: the four channels (CHANNEL_SETTINGS: 4 episodes,
    82 unknowns) and the paper's whole 290-unknown problem (TRACKING_SETTINGS: 30 episodes);
 2. the reference a user would otherwise write (bench/reference.py: solve_ivp with
@@ -59,6 +60,7 @@ from rfjax.tracking import (  # noqa: E402
 FOLLOWERS = 5
 ERROR_BAR = 1e-5  # core issue's bar for paper-type followers
 N_STATE, N_INPUT = rotorcraft.N_STATE, rotorcraft.N_INPUT
+CHUNKS_IN_FLIGHT = 2  # per device: the next chunk is dispatched while the last one computes
 
 
 def chunk_key(data_key, chunk):
@@ -91,21 +93,39 @@ def _at_the_gamma(params, K, status, iterations):
 def run_all(params, gamma, data_key, chunk_draws, devices, structure, options, timings=None):
     """Every chunk, round-robin over ``devices``, one host thread each; results gathered on the host.
 
-    Only per-draw arrays come back, so memory is bounded by the chunks in flight.
+    Each thread keeps its device busy, as the sweep's driver does: the chunks are sliced on
+    the host, and a chunk is dispatched before the results of the one ahead of it are
+    fetched (:data:`CHUNKS_IN_FLIGHT`). Before, each device waited on the host's Python
+    between chunks: 0.91 of that time with it (200 draws, two devices, interleaved in one
+    process). Only per-draw arrays come back, so memory is bounded by the chunks in flight.
+    ``timings`` gets each chunk's share of the wall: the time since its thread's previous
+    result (since the thread's start for its first).
     """
     draws = params.a1x.shape[0]
     chunks = -(-draws // chunk_draws)
-    padded = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunks * chunk_draws - draws, 0)]), params)
+    on_host = jax.device_get(params)
+    padded = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], chunks * chunk_draws - draws, 0)]), on_host)
     results = [None] * chunks
 
     def worker(first, device):
-        for c in range(first, chunks, len(devices)):
-            start = time.perf_counter()
-            part = jax.device_put(jax.tree.map(lambda x, c=c: x[c * chunk_draws : (c + 1) * chunk_draws], padded), device)
-            out = run_chunk(part, gamma, chunk_key(data_key, c), structure, options)
-            results[c] = [np.asarray(x) for x in jax.block_until_ready(out)]
+        in_flight, last = [], time.perf_counter()
+
+        def fetch():
+            nonlocal last
+            c, out = in_flight.pop(0)
+            results[c] = [np.asarray(x) for x in out]
+            now = time.perf_counter()
             if timings is not None:
-                timings.append(time.perf_counter() - start)
+                timings.append(now - last)
+            last = now
+
+        for c in range(first, chunks, len(devices)):
+            part = jax.device_put(jax.tree.map(lambda x, c=c: x[c * chunk_draws : (c + 1) * chunk_draws], padded), device)
+            in_flight.append((c, run_chunk(part, gamma, chunk_key(data_key, c), structure, options)))
+            if len(in_flight) == CHUNKS_IN_FLIGHT:
+                fetch()
+        while in_flight:
+            fetch()
 
     threads = [threading.Thread(target=worker, args=(i, d)) for i, d in enumerate(devices)]
     for thread in threads:
@@ -295,13 +315,13 @@ def time_parts(structure, params, gamma, data_key, chunk_draws, options, repeats
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--draws", type=int, default=100, help="five-follower draws (default 100 = 500 problems)")
-    parser.add_argument("--chunk-draws", type=int, default=10, help="draws per compiled chunk (default 10 = 50 problems)")
+    parser.add_argument("--chunk-draws", type=int, default=25, help="draws per compiled chunk (default 25 = 125 problems)")
     parser.add_argument("--gamma", type=float, default=0.1)
     parser.add_argument("--repeats", type=int, default=3, help="timed passes over all draws (median reported)")
     parser.add_argument("--reference-problems", type=int, default=3, help="problems run through the NumPy/SciPy reference")
-    parser.add_argument("--devices", type=int, default=os.cpu_count(), help="CPU devices, one chunk each at a time")
+    parser.add_argument("--devices", type=int, default=os.cpu_count(), help="CPU devices, one host thread each")
     parser.add_argument("--learners", default="channels,full", help="which learners to time: channels, full or both")
-    parser.add_argument("--learn-batch", type=int, default=32, help="channel problems learned together (batch_size)")
+    parser.add_argument("--learn-batch", type=int, default=50, help="channel problems learned together (batch_size)")
     parser.add_argument(
         "--policy-steps", choices=("line-search", "plain"), default="line-search",
         help="policy iteration: Newton steps with exact line search (default) or the paper's plain steps",
