@@ -1,8 +1,9 @@
 """What every benchmark here shares: the environment it ran in, repeat-and-median timing,
 peak memory, the machine's measured matmul rate and the FLOP model of one problem.
 
-Import this module before numpy or jax: it makes the thread settings of the command line
-(``rfjax._host``: one BLAS thread, a larger XLA pool) unless the caller chose values.
+Import this module before numpy or jax: it makes the host settings of the command line
+(``rfjax._host``: one BLAS thread, a larger XLA pool, XLA's elemental fusion emitter)
+unless the caller chose values.
 """
 
 from __future__ import annotations
@@ -13,10 +14,10 @@ import os
 import platform
 import time
 
-from rfjax._host import configure_threads  # noqa: E402
+from rfjax._host import configure_host  # noqa: E402
 from rfjax.integrators import tableau  # noqa: E402
 
-configure_threads()
+configure_host()
 
 import jax  # noqa: E402
 

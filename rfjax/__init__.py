@@ -5,8 +5,9 @@ rotorcrafts with unknown dynamics using reinforcement learning": each follower l
 discounted optimal tracking gain by off-policy policy iteration on its own data.
 
 rfjax computes in float64: enable it before use with
-``jax.config.update("jax_enable_x64", True)``. On CPU, call ``rfjax.configure_threads()``
-before the first computation too (one BLAS thread, a larger XLA pool: see ``rfjax._host``).
+``jax.config.update("jax_enable_x64", True)``. On CPU, call ``rfjax.configure_host()``
+before the first computation too (one BLAS thread, a larger XLA pool, XLA's elemental fusion
+emitter: see ``rfjax._host``; ``configure_threads`` is its former name).
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -23,6 +24,7 @@ from . import regulator as regulator
 from . import rollout as rollout
 from . import rotorcraft as rotorcraft
 from . import tracking as tracking
+from ._host import configure_host as configure_host
 from ._host import configure_threads as configure_threads
 from .certificate import Certificate as Certificate
 from .certificate import Verdict as Verdict

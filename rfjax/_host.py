@@ -1,4 +1,4 @@
-"""Thread settings of the host process, made before the JAX backend and LAPACK start (DESIGN §6).
+"""Settings of the host process, made before the JAX backend and LAPACK start (DESIGN §6).
 
 - ``OPENBLAS_NUM_THREADS=1``. The LAPACK that XLA calls on CPU is scipy's OpenBLAS,
   read when it loads, at the first LAPACK call. Its own threads fight XLA's for the
@@ -8,16 +8,31 @@
   pieces are done. With the default pool (one thread per core), two such kernels at
   once, on two devices or as two independent operations of one program, wait on each
   other for ever. A few spare threads prevent it.
+- ``--xla_cpu_use_fusion_emitters=false`` in ``XLA_FLAGS``, read when the backend starts:
+  XLA:CPU compiles its loop fusions with the elemental emitter instead of the newer
+  fusion emitters. rfjax's programs are thousands of small fusions, so compilation is
+  what this changes: the default study's four programs compiled in 35 s instead of 46 s,
+  with the process's peak memory (the compiler's) 676 MB instead of 1.58 GB, and computed
+  no slower (81 against 84 s). The learner's and the certificate's results are bit for bit
+  the same; the oracle's gains at roundoff (bench/README.md, "The compiler's emitter").
 
-Either is left alone when the caller has set it.
+Each is left alone when the caller has set it.
 """
 
 from __future__ import annotations
 
 import os
 
+FUSION_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
-def configure_threads() -> None:
-    """Set the two variables above unless already set; effective only before the first JAX computation."""
+
+def configure_host() -> None:
+    """Make the settings above unless already made; effective only before the first JAX computation."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("PJRT_NPROC", str(max(8, os.cpu_count() or 1)))
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FUSION_EMITTERS_FLAG}".strip()
+
+
+configure_threads = configure_host  # the name of earlier releases

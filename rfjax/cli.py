@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from ._host import configure_threads
+from ._host import configure_host
 from .experiments._options import UsageError as UsageError
 
 COMMANDS = {
@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if own_process else list(argv)
     args = _parser(argv).parse_args(argv)
     args.own_process = own_process
-    configure_threads()
+    configure_host()
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -1,8 +1,9 @@
 """Tests run in float64, as rfjax requires; switched on here, never inside the library.
 
-The host's thread settings of the command line (``rfjax._host``: one BLAS thread, a
-larger XLA pool), made before any test starts JAX or loads LAPACK: with XLA's default
-pool two batched LAPACK kernels can deadlock, and threaded BLAS is 10-20x slower here.
+The host settings of the command line (``rfjax._host``: one BLAS thread, a larger XLA
+pool, XLA's elemental fusion emitter), made before any test starts JAX or loads LAPACK:
+with XLA's default pool two batched LAPACK kernels can deadlock, and threaded BLAS is
+10-20x slower here.
 
 XLA compiles the tests' programs without LLVM's optimisations: the suite's time is mostly
 compilation of small-batch programs (22 of 27 s in a group of the verdict family), which
@@ -14,12 +15,12 @@ flags. Set XLA_FLAGS with another level to test that one.
 
 import os
 
-from rfjax._host import configure_threads
+from rfjax._host import configure_host
 
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     fast_compile = " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + fast_compile).strip()
-configure_threads()
+configure_host()
 
 import gc  # noqa: E402
 
