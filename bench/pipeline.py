@@ -7,7 +7,8 @@ Side by side, in one run, on the same problems:
    spread over ``--devices`` CPU devices (default one per core), one host thread each,
    which dispatches a chunk before it fetches the last one's results;
    with each learner of ``--learners``: the four channels (CHANNEL_SETTINGS: 4 episodes,
-   82 unknowns) and the paper's whole 290-unknown problem (TRACKING_SETTINGS: 30 episodes);
+   82 unknowns) and the paper's whole 290-unknown problem (TRACKING_SETTINGS: 30 episodes,
+   problems learned 5 at a time);
 2. the reference a user would otherwise write (bench/reference.py: solve_ivp with
    Kronecker accumulators per interval, numpy.linalg.lstsq per iteration), one agent at a
    time, on the first few problems, from the same initial states and exploration;
@@ -323,6 +324,10 @@ def main(argv=None):
     parser.add_argument("--learners", default="channels,full", help="which learners to time: channels, full or both")
     parser.add_argument("--learn-batch", type=int, default=50, help="channel problems learned together (batch_size)")
     parser.add_argument(
+        "--full-learn-batch", type=int, default=5,
+        help="290-unknown problems learned together (batch_size; 0.90x the time of one at a time, bench/README.md)",
+    )  # fmt: skip
+    parser.add_argument(
         "--policy-steps", choices=("line-search", "plain"), default="line-search",
         help="policy iteration: Newton steps with exact line search (default) or the paper's plain steps",
     )  # fmt: skip
@@ -341,9 +346,9 @@ def main(argv=None):
     chunk_draws = min(args.chunk_draws, args.draws)
     K_oracle, oracle_margin = oracle_gains(params, args.gamma, chunk_draws)
     line_search = args.policy_steps == "line-search"
-    options = {  # the full learner's problems are learned one at a time
+    options = {
         "channels": dict(batch_size=args.learn_batch, line_search=line_search),
-        "full": dict(batch_size=1, line_search=line_search),
+        "full": dict(batch_size=args.full_learn_batch, line_search=line_search),
     }
     timed = {
         structure: time_learner(
@@ -461,6 +466,7 @@ def main(argv=None):
         "policy_steps": args.policy_steps,
         "draws": args.draws,
         "chunk_problems": chunk_draws * FOLLOWERS,
+        "learn_batch": {structure: options[structure]["batch_size"] for structure in structures},
         "devices": len(devices),
         "reference_problems": len(ref_times),
         "reference_s": ref_times,
