@@ -15,6 +15,8 @@
   with the process's peak memory (the compiler's) 676 MB instead of 1.58 GB, and computed
   no slower (81 against 84 s). The learner's and the certificate's results are bit for bit
   the same; the oracle's gains at roundoff (bench/README.md, "The compiler's emitter").
+  The test suite compiles without LLVM's optimisations and keeps the fusion emitters there
+  (tests/conftest.py says why).
 
 Each is left alone when the caller has set it.
 """

@@ -138,7 +138,10 @@ def test_the_staged_tests_give_the_full_ladders_bracket(noise):
     """Every rung tested for every gain, one test at a time, against the certificate's stages.
 
     A later stage is skipped only where it cannot narrow a bracket: wherever the full ladder
-    is consistent, the certificate's ends are its ends, exactly.
+    is consistent, the certificate's ends are its ends, the same rungs of the same abscissa.
+    The two are different compiled programs: at XLA's default optimisation level they round
+    the abscissa differently in its last bits (3e-15 relative), while a different rung moves
+    an end by at least 1e-7 of the scale.
     """
     rng = np.random.default_rng(21)
     count, n, m = 4, 4, 2
@@ -167,7 +170,8 @@ def test_the_staged_tests_give_the_full_ladders_bracket(noise):
             staged_ran += int(not (high1 <= a + d * RUNG_STAGES[1][0] and low1 >= a - d * RUNG_STAGES[1][0]))
             if low <= high:
                 compared += 1
-                assert float(cert.low[i, j]) == low and float(cert.high[i, j]) == high, (i, j, low, high)
+                ends = (float(cert.low[i, j]), float(cert.high[i, j]))
+                assert ends == (pytest.approx(low, rel=1e-12, abs=1e-15), pytest.approx(high, rel=1e-12, abs=1e-15)), (i, j)
     assert compared >= 40
     if noise:
         assert staged_ran > 0  # some gains needed a later stage
