@@ -13,8 +13,10 @@
   fusion emitters. rfjax's programs are thousands of small fusions, so compilation is
   what this changes: the default study's four programs compiled in 35 s instead of 46 s,
   with the process's peak memory (the compiler's) 676 MB instead of 1.58 GB, and computed
-  no slower (81 against 84 s). The learner's and the certificate's results are bit for bit
-  the same; the oracle's gains at roundoff (bench/README.md, "The compiler's emitter").
+  no slower (81 against 84 s). Results move at roundoff at most: in the default study every
+  learner and certificate column was bit for bit the same and the oracle's gains moved in
+  their last digits; the benchmark's channel gains and ``rfjax paper``'s numbers moved at
+  roundoff, every status and verdict the same (bench/README.md, "The compiler's emitter").
   The test suite compiles without LLVM's optimisations and keeps the fusion emitters there
   (tests/conftest.py says why).
 
