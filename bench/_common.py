@@ -12,6 +12,7 @@ import datetime
 import json
 import os
 import platform
+import resource
 import time
 
 from rfjax._host import configure_host  # noqa: E402
@@ -79,6 +80,18 @@ def timed(fn, *args, repeats: int):
         out = jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - start)
     return float(np.median(times)), times, first, out
+
+
+def cores_busy(fn, *args, repeats: int) -> float:
+    """The cores ``fn(*args)`` keeps busy: the process's CPU time (user + system) over the wall time of
+    ``repeats`` calls, each blocked until ready. XLA:CPU runs a program's independent operations at
+    once on its thread pool, so one device can keep more than one core busy."""
+    jax.block_until_ready(fn(*args))
+    before, start = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    for _ in range(repeats):
+        jax.block_until_ready(fn(*args))
+    wall, after = time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF)
+    return (after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime) / wall
 
 
 def matmul_rate(size: int = 1024, repeats: int = 5) -> float:

@@ -261,7 +261,8 @@ def learner_flops(structure, iterations):
 
 
 def time_parts(structure, params, gamma, data_key, chunk_draws, options, repeats):
-    """Where one chunk's time goes on one device, each part compiled and timed on its own (ms per problem).
+    """Where one chunk's time goes on one device, each part compiled and timed on its own: ``(ms per
+    problem, cores busy)`` by part (the cores: :func:`_common.cores_busy`; ms times cores is core time).
 
     Collection (``collect_tracking``), learning (``learn`` / ``learn_blocks``), of which the
     factorisation is the data matrix's QR (``learner._reduced``, timed alone) and the rest the
@@ -305,12 +306,13 @@ def time_parts(structure, params, gamma, data_key, chunk_draws, options, repeats
         "stability_check": (stability, A, B, K),
         "oracle": (solve_oracle, A, B, C),
     }
-    out = {}
+    out, cores = {}, {}
     for name, (fn, *fn_args) in parts.items():
         median, *_ = _common.timed(fn, *fn_args, repeats=repeats)
         out[name] = 1e3 * median / problems
+        cores[name] = _common.cores_busy(fn, *fn_args, repeats=repeats)
     out["policy_iteration_and_verdict"] = out["learning"] - out["factorisation"]
-    return out
+    return out, cores
 
 
 def main(argv=None):
@@ -370,9 +372,10 @@ def main(argv=None):
         structure: time_parts(structure, params, args.gamma, data_key, chunk_draws, options[structure], args.repeats)
         for structure in structures
     }
-    for structure, split in splits.items():
+    for structure, (split, cores) in splits.items():
         print(f"{structure}: where the time goes (ms per problem, one device): "
               + ", ".join(f"{k} {v:.3f}" for k, v in split.items()))  # fmt: skip
+        print(f"{structure}: cores busy on that one device: " + ", ".join(f"{k} {v:.2f}" for k, v in cores.items()))
 
     # The reference, one agent at a time, on the 290-unknown problem (its own 30 episodes).
     ref_times, ref_errors, ref_vs_rfjax = [], [], []
@@ -448,9 +451,10 @@ def main(argv=None):
             "channels_max_error_vs_oracle": ch["max_error_vs_oracle"],
             "channels_mean_iterations": ch["mean_iterations"],
         })  # fmt: skip
-    for structure, split in splits.items():
+    for structure, (split, cores) in splits.items():
         flops = learner_flops(structure, timed[structure]["mean_iterations"])
         result[f"{structure}_time_split_ms_per_problem"] = split
+        result[f"{structure}_cores_busy_by_part"] = cores
         result[f"{structure}_flops_per_problem"] = flops
         result[f"{structure}_achieved_gflops_by_part"] = {
             part: flops[part] / (split[part] * 1e-3) / 1e9 for part in ("collection", "learning")
