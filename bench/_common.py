@@ -84,9 +84,9 @@ def timed(fn, *args, repeats: int):
 
 def cores_busy(fn, *args, repeats: int) -> float:
     """The cores ``fn(*args)`` keeps busy: the process's CPU time (user + system) over the wall time of
-    ``repeats`` calls, each blocked until ready. XLA:CPU runs a program's independent operations at
-    once on its thread pool, so one device can keep more than one core busy."""
-    jax.block_until_ready(fn(*args))
+    ``repeats`` calls, each blocked until ready; ``fn`` compiled already (as after :func:`timed`).
+    XLA:CPU runs a program's independent operations at once on its thread pool, so one device can
+    keep more than one core busy."""
     before, start = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     for _ in range(repeats):
         jax.block_until_ready(fn(*args))
