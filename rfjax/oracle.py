@@ -469,40 +469,47 @@ def siso_abscissa(A, B, C, q, r, gamma) -> jax.Array:
     With the transfer function N/Δ = C A^{n-1} B / det(zI - A), the closed-loop poles z of the
     discounted optimum (Chang and Letov's return difference, shifted by c = γ/2) are the roots
     with Re z < c of Δ(z) Δ(2c - z) + (q/r) N² = 0. In u = z (2c - z) that is
-    det(uI - (2cA - A²)) + (q/r) N² = 0, a polynomial of degree n (Faddeev and LeVerrier; its
-    roots by the companion matrix), and each root u gives z = u / (c + √(c² - u)) without
-    cancellation. Against 40-digit eigenvalues of the Hamiltonian, on the rotorcraft lateral
-    channels of 200 sampled draws, it erred by at most 3e-13 where :func:`optimal_abscissa`
-    erred by 5e-11 (at large γ, where γ/2 and the Hamiltonian's eigenvalue cancel), in half its
-    time. The relative degree is not checked (the values may be traced): on a plant with zeros
-    the result is wrong. ``A [..., n, n]``, ``B [..., n, 1]``, ``C [..., 1, n]``, ``q``, ``r``,
-    ``gamma`` ``[...]``.
+    det(uI - (2cA - A²)) + (q/r) N² = 0, a polynomial of degree n whose roots the companion
+    matrix gives, and each root u gives z = u / (c + √(c² - u)) without cancellation. The
+    polynomial's coefficients come from A's eigenvalues λ, as Π (u - λ (2c - λ)): built from
+    traces of powers of 2cA - A² (Faddeev and LeVerrier) they lost the small roots where A's
+    modes lie far apart, as at the edges of the worst-case search's box (α off by up to 1.6e-2).
+    Against 40-digit eigenvalues of the Hamiltonian, for γ from 0.01 to 1000, it erred by at most
+    2.7e-12 on 120 lateral channels at and near the corners of that box (the Hamiltonian route:
+    1.8e-7) and 5.3e-15 on 60 channels of sampled draws (1.7e-11). The relative degree is not
+    checked (the values may be traced): on a plant with zeros the result is wrong.
+    ``A [..., n, n]``, ``B [..., n, 1]``, ``C [..., 1, n]``, ``q``, ``r``, ``gamma`` ``[...]``.
     """
 
     def one(A, B, C, q, r, gamma):
-        n = A.shape[-1]
-        c = 0.5 * gamma
-        gain = (C @ jnp.linalg.matrix_power(A, n - 1) @ B)[0, 0]
-        phi = _characteristic_polynomial(2.0 * c * A - A @ A).at[0].add(q / r * gain * gain)
-        companion = jnp.zeros((n, n), A.dtype).at[1:, :-1].set(jnp.eye(n - 1, dtype=A.dtype)).at[:, -1].set(-phi[:-1])
-        u = jnp.linalg.eigvals(companion)
-        return jnp.max((u / (c + jnp.sqrt(c * c - u))).real)
+        return _siso_margin(*_siso_plant(A, B, C), q / r, gamma)
 
     args = (jnp.asarray(x, dtype=jnp.float64) for x in (A, B, C, q, r, gamma))
     return jnp.vectorize(one, signature="(n,n),(n,m),(p,n),(),(),()->()")(*args)
 
 
-def _characteristic_polynomial(M):
-    """Coefficients of det(uI - M), constant term first, ``[n + 1]`` (Faddeev and LeVerrier)."""
-    n = M.shape[-1]
-    eye = jnp.eye(n, dtype=M.dtype)
-    coefficients = [None] * n + [jnp.ones((), M.dtype)]
-    K = eye
-    for k in range(1, n + 1):
-        if k > 1:
-            K = M @ K + coefficients[n - k + 1] * eye
-        coefficients[n - k] = -jnp.trace(M @ K) / k
-    return jnp.stack(coefficients)
+def _siso_plant(A, B, C):
+    """What :func:`siso_abscissa` needs of the plant at every γ: A's eigenvalues and N = C A^{n-1} B."""
+    n = A.shape[-1]
+    return jnp.linalg.eigvals(A), (C @ jnp.linalg.matrix_power(A, n - 1) @ B)[0, 0]
+
+
+def _siso_margin(eigenvalues, N, weight, gamma):
+    """α(γ) of :func:`siso_abscissa` from A's ``eigenvalues``, N and ``weight`` = q / r."""
+    n = eigenvalues.shape[-1]
+    c = 0.5 * gamma
+    phi = _monic_polynomial(eigenvalues * (2.0 * c - eigenvalues)).real.at[0].add(weight * N * N)
+    companion = jnp.zeros((n, n), phi.dtype).at[1:, :-1].set(jnp.eye(n - 1, dtype=phi.dtype)).at[:, -1].set(-phi[:-1])
+    u = jnp.linalg.eigvals(companion)
+    return jnp.max((u / (c + jnp.sqrt(c * c - u))).real)
+
+
+def _monic_polynomial(roots):
+    """Coefficients of Π (u - rootᵢ), constant term first, ``[n + 1]``."""
+    coefficients = jnp.zeros(roots.shape[-1] + 1, roots.dtype).at[0].set(1.0)
+    for root in roots:  # multiply by (u - root)
+        coefficients = jnp.concatenate([jnp.zeros(1, roots.dtype), coefficients[:-1]]) - root * coefficients
+    return coefficients
 
 
 MARGINS = ("care", "hamiltonian", "siso")
@@ -543,12 +550,13 @@ def critical_discount(
 
     def one(A, B, C, Q, R, gamma_max):
         Q_bar = C.T @ Q @ C
+        plant = _siso_plant(A, B, C) if margin == "siso" else None  # the same at every γ
 
         def alpha(gamma):  # the margin α(γ) = max Re λ(A + B K_f(γ)), by the chosen route
             if margin == "care":
                 return closed_loop_abscissa(A, B, discounted_lqr(A, B, Q_bar, R, gamma)[1])
             if margin == "siso":
-                return siso_abscissa(A, B, C, Q[0, 0], R[0, 0], gamma)
+                return _siso_margin(*plant, Q[0, 0] / R[0, 0], gamma)
             return optimal_abscissa(A, B, Q_bar, R, gamma)
 
         grid = jnp.concatenate([jnp.zeros(1), jnp.geomspace(1e-3, 1.0, grid_points - 1) * gamma_max])

@@ -366,6 +366,51 @@ def test_siso_abscissa_matches_scipys_care_gain():
     assert np.any(expected > 0) and np.any(expected < 0)  # both sides of the boundary are in the sample
 
 
+def box_corner_lateral_channels(rng, count: int):
+    """Lateral channels (A, B, C) with each parameter at a face of the worst-case search's box (EDGE inside
+    it) or uniform inside: gains near 0, modes from 1e-6 to 60 s⁻¹ apart."""
+    from rfjax import worst_case
+
+    box = worst_case.box("all")
+    low, high = np.asarray(box.low)[:6], np.asarray(box.high)[:6]  # the x channel's a1, a2, b, a3, a4, a5
+    plants = []
+    for _ in range(count):
+        u = rng.choice([worst_case.EDGE, 1.0 - worst_case.EDGE, rng.uniform()], size=6)
+        a1, a2, b, a3, a4, a5 = low + u * (high - low)
+        A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]], dtype=float)
+        plants.append((A, np.array([[0.0], [b], [0.0], [0.0]]), np.eye(4)[2:3]))
+    return plants
+
+
+def test_siso_abscissa_holds_at_the_corners_of_the_worst_case_box():
+    """Where the channel's modes lie far apart (a2 = -60 beside modes of 1e-6) and its gain is near 0:
+    the polynomial's coefficients from traces of powers (Faddeev–LeVerrier) put α off by up to 1.6e-2
+    there, and the worst-case search reported γ_c = 0 for a channel whose γ_c is 0.098."""
+    rng = np.random.default_rng(12)
+    plants = box_corner_lateral_channels(rng, 32)
+    gammas = np.geomspace(0.01, 1000.0, 7)
+    A, B, C = (np.stack([plant[k] for plant in plants for _ in gammas]) for k in range(3))
+    gamma = np.tile(gammas, len(plants))
+    expected = []
+    for A_i, B_i, C_i, g in zip(A, B, C, gamma):
+        P = sl.solve_continuous_are(A_i - g / 2 * np.eye(4), B_i, 100.0 * C_i.T @ C_i, np.eye(1))
+        expected.append(np.max(np.linalg.eigvals(A_i - B_i @ B_i.T @ P).real))
+    expected = np.array(expected)
+    got = np.asarray(oracle.siso_abscissa(A, B, C, 100.0, 1.0, gamma))
+    assert np.all(np.abs(got - expected) <= 1e-9 * (1.0 + np.abs(expected))), np.max(np.abs(got - expected))
+    # And γ_c itself, against the CARE's route, on these plants and on the search's false minimum.
+    A, B, C = (np.stack([plant[k] for plant in plants]) for k in range(3))
+    Q, R = np.full((len(plants), 1, 1), 100.0), np.ones((len(plants), 1, 1))
+    by_care, by_siso = (np.asarray(oracle.critical_discount(A, B, C, Q, R, margin=m)) for m in ("care", "siso"))
+    assert np.array_equal(np.isinf(by_care), np.isinf(by_siso)) and np.isfinite(by_care).sum() >= 4
+    np.testing.assert_allclose(by_siso[np.isfinite(by_care)], by_care[np.isfinite(by_care)], rtol=1e-9)
+    a1, a2, b, a3, a4, a5 = -4e-4, -59.99917107509255, 5.968376468359216e-4, -5.00001, -5e-7, -1.264139654603162e-3
+    A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]])  # the search's y channel
+    B, C = np.array([[0.0], [b], [0.0], [0.0]]), np.eye(4)[2:3]
+    by_care, by_siso = (float(oracle.critical_discount(A, B, C, Q[0], R[0], margin=m)) for m in ("care", "siso"))
+    assert by_care == pytest.approx(0.0976599, rel=1e-5) and by_siso == pytest.approx(by_care, rel=1e-9)
+
+
 def sweep_follower(draw: int, follower: int):
     """Follower ``follower`` of draw ``draw`` of the default study (seed 0), as (A, B, C)."""
     from rfjax.sweep import sweep_keys
