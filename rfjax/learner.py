@@ -60,7 +60,8 @@ ADMISSIBLE_RTOL = 1e-6
 # stabilising one can dip below zero by its error in its smallest eigenvalues (-3e-6 ‖D‖ seen
 # on a 290-unknown problem, its gain right to 1e-7).
 FIXED_POINT_RTOL = 1e-3
-_COND_ITERATIONS = 10  # power / inverse-iteration steps of the condition estimate
+_COND_STEPS = 6  # Lanczos steps of each end of the condition estimate (6 beat 10 power steps on every case tried)
+_LANCZOS_STOP = 1e-13  # a Lanczos step whose new direction is below this of the operator's scale ends the run
 # The line search (_step_length): a step may cancel at most one digit of the gain; its length is
 # bracketed on a grid of this many points, then refined by this many Newton steps.
 STEP_CANCELLATION = 0.1
@@ -283,29 +284,46 @@ def regressor(data: BellmanData, K, R) -> tuple[jax.Array, jax.Array]:
 
 
 def _triangular_cond(T):
-    """σ_max / σ_min of an upper-triangular T by power and inverse iteration (triangular solves only).
+    """σ_max / σ_min of an upper-triangular T by Lanczos on TᵀT and on its inverse (triangular solves only).
 
-    Both estimates are bounded by the truth (the estimate is ≤ the exact condition number)
-    and, from a start with a component along the extreme singular vectors, converge fast;
+    Each end is the largest eigenvalue of the tridiagonal that :data:`_COND_STEPS` Lanczos
+    steps give (:func:`_lanczos_top`): a lower bound of σ_max² and of 1/σ_min², so the
+    estimate is ≤ the exact condition number, and from a start with a component along the
+    extreme singular vectors it converges much faster than the power iteration it replaces
+    (10 steps of power and inverse iteration: 42 passes over T, these 6 steps 24, and closer);
     the tests hold it against numpy's SVD. ``inf`` for a numerically singular T.
     """
     p = T.shape[-1]
     start = jnp.cos(1.0 + jnp.arange(p, dtype=T.dtype) * 0.7548776662466927)  # no sign pattern, no key needed
     start = start / jnp.linalg.norm(start)
-
-    def normalised(v):
-        return v / jnp.linalg.norm(v)
-
-    def power(_, v):
-        return normalised(T.T @ (T @ v))
-
-    def inverse(_, v):
-        return normalised(jsl.solve_triangular(T, jsl.solve_triangular(T, v, trans="T"), lower=False))
-
-    v_max = jax.lax.fori_loop(0, _COND_ITERATIONS, power, start)
-    v_min = jax.lax.fori_loop(0, _COND_ITERATIONS, inverse, start)
-    cond = jnp.linalg.norm(T @ v_max) / jnp.linalg.norm(T @ v_min)
+    top = _lanczos_top(lambda v: T.T @ (T @ v), start)
+    bottom = _lanczos_top(lambda v: jsl.solve_triangular(T, jsl.solve_triangular(T, v, trans="T"), lower=False), start)
+    cond = jnp.sqrt(top * bottom)
     return jnp.where(jnp.isfinite(cond), cond, jnp.inf)
+
+
+def _lanczos_top(apply, start):
+    """The largest eigenvalue of the tridiagonal of :data:`_COND_STEPS` Lanczos steps on the symmetric
+    operator ``apply`` from the unit vector ``start``: ≤ the operator's largest eigenvalue. Where the
+    Krylov space closes (a new direction below :data:`_LANCZOS_STOP` of the largest diagonal entry so far,
+    e.g. when it is smaller than the step count) the remaining steps add zeros, which leave it unchanged."""
+
+    def step(j, state):
+        previous, v, beta, alphas, betas = state
+        w = apply(v) - beta * previous
+        alpha = v @ w
+        w = w - alpha * v
+        alphas = alphas.at[j].set(alpha)
+        beta = jnp.linalg.norm(w)
+        go_on = beta > _LANCZOS_STOP * jnp.max(jnp.abs(alphas))
+        beta = jnp.where(go_on, beta, 0.0)
+        return v, jnp.where(go_on, w / jnp.where(go_on, beta, 1.0), 0.0), beta, alphas, betas.at[j].set(beta)
+
+    zeros = jnp.zeros(_COND_STEPS, start.dtype)
+    state = (jnp.zeros_like(start), start, jnp.zeros((), start.dtype), zeros, zeros)
+    _, _, _, alphas, betas = jax.lax.fori_loop(0, _COND_STEPS, step, state)
+    off = betas[:-1]
+    return jnp.linalg.eigvalsh(jnp.diag(alphas) + jnp.diag(off, 1) + jnp.diag(off, -1))[-1]
 
 
 def _min_norm(T, rhs, rtol):
@@ -328,7 +346,7 @@ class _Triangle(NamedTuple):
 
 def _reduced(data: BellmanData):
     """The once-per-problem part of the solve: R_Z diag(s) (the data rows, exactly) split into the
-    value block's rows and the rest, and R11's condition."""
+    value block's rows and the rest."""
     nv = data.delta_xx.shape[-1]
     n, m = data.int_xu.shape[-2:]
     Z = _data_matrix(data)
@@ -340,8 +358,7 @@ def _reduced(data: BellmanData):
     height = max(Rz.shape[0], nv + m * n + 1)
     Rz = jnp.zeros((height, Z.shape[1]), Z.dtype).at[: Rz.shape[0]].set(Rz)
     rows = Rz * s
-    value_cond = _triangular_cond(Rz[:nv, :nv])  # R11's columns have unit norm: the scaled value block
-    return finite, _Rows.split(rows[:nv], n, m), _Rows.split(rows[nv:], n, m), value_cond
+    return finite, _Rows.split(rows[:nv], n, m), _Rows.split(rows[nv:], n, m)
 
 
 def _triangle(top: _Rows, bottom: _Rows, K, R) -> _Triangle:
@@ -611,8 +628,8 @@ def _learn_qr(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, 
     """
     nv = data.delta_xx.shape[-1]
     m, n = K0.shape
-    finite, top, bottom, value_cond = _reduced(data)
-    eliminate = value_cond < 0.1 / rank_rtol
+    finite, top, bottom = _reduced(data)
+    eliminate = _triangular_cond(top.D / _column_scale(top.D)) < 0.1 / rank_rtol  # R11, columns of unit norm
 
     def evaluate(K):
         tri = _triangle(top, bottom, K, R)
@@ -646,7 +663,7 @@ def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_r
     """
     nv = data.delta_xx.shape[-1]
     m, n = K0.shape
-    finite, top, bottom, value_cond = _reduced(data)
+    finite, top, bottom = _reduced(data)
 
     def step(K):
         return jnp.linalg.solve(R, _improved_gain(bottom, K, R).reshape(m, n))
@@ -662,10 +679,11 @@ def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_r
     theta0, residual0 = _eliminated(tri0, nv)
     P0_sd = _triangle_value_sd(tri0, residual0, rows_used - theta0.size)
     d = jnp.abs(jnp.diag(tri.T[nv:, nv:]))
+    # T's first nv columns are [R11; 0] (unit column norms), so cond(T) ≥ cond(R11): where the
+    # triangle's estimate passes, D can be eliminated too (as _learn_qr's test of R11 would find).
     sound = (
-        (value_cond < 0.1 / rank_rtol)  # D can be eliminated
-        & (jnp.min(d) > 1e3 * rank_rtol * jnp.max(d))  # the gain block's triangular solve (_solve_gain_block)
-        & (estimate < 0.1 / rank_rtol)  # the verdict by the triangle (_verdict_from_triangle)
+        (jnp.min(d) > 1e3 * rank_rtol * jnp.max(d))  # the gain block's triangular solve (_solve_gain_block)
+        & (estimate < 0.1 / rank_rtol)  # the verdict by the triangle (_verdict_from_triangle), and D's elimination
         & jnp.all(jnp.isfinite(K))
     )
     P = unvech(theta[:nv], n)

@@ -173,3 +173,21 @@ def test_batches_are_evened_out_and_only_the_unsound_are_solved_again():
                 np.testing.assert_allclose(redone[key][i], expected[key], rtol=1e-15)
     jaxpr = str(jax.make_jaxpr(lambda a: learner._map_in_batches(fast, a, 32))((jnp.ones((100, 3)), jnp.ones((100, 3)))))
     assert "f64[4,25,3]" in jaxpr and "128" not in jaxpr
+
+
+def test_condition_estimate_is_a_close_lower_bound_of_numpys():
+    # Lanczos on TᵀT and on its inverse: each end a Ritz value, so never above the truth.
+    # Sizes below the step count close the Krylov space early; a zero pivot is singular.
+    rng = np.random.default_rng(3)
+    for p in (1, 2, 3, 5, 30, 120):
+        for decades in (0.0, 3.0, 8.0, 12.0):
+            U, _ = np.linalg.qr(rng.standard_normal((p + 10, p)))
+            V, _ = np.linalg.qr(rng.standard_normal((p, p)))
+            T = np.linalg.qr((U * np.logspace(0.0, -decades, p)) @ V.T, mode="r")
+            T = T / np.linalg.norm(T, axis=0)  # unit columns, as the learner's triangles
+            exact = np.linalg.cond(T)
+            estimate = float(learner._triangular_cond(jnp.asarray(T)))
+            assert 0.9 * exact <= estimate <= exact * (1.0 + 1e-9), (p, decades, estimate, exact)
+    singular = np.triu(rng.standard_normal((6, 6)))
+    singular[3, 3] = 0.0
+    assert np.isinf(float(learner._triangular_cond(jnp.asarray(singular))))
