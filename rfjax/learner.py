@@ -60,7 +60,7 @@ ADMISSIBLE_RTOL = 1e-6
 # stabilising one can dip below zero by its error in its smallest eigenvalues (-3e-6 ‖D‖ seen
 # on a 290-unknown problem, its gain right to 1e-7).
 FIXED_POINT_RTOL = 1e-3
-_COND_STEPS = 6  # Lanczos steps of each end of the condition estimate (6 beat 10 power steps on every case tried)
+_COND_STEPS = 6  # Lanczos steps of each end of the condition estimate (closer than 10 power steps: bench/README.md)
 _LANCZOS_STOP = 1e-13  # a Lanczos step whose new direction is below this of the operator's scale ends the run
 # The line search (_step_length): a step may cancel at most one digit of the gain; its length is
 # bracketed on a grid of this many points, then refined by this many Newton steps.
