@@ -179,15 +179,17 @@ def test_condition_estimate_is_a_close_lower_bound_of_numpys():
     # Lanczos on TᵀT and on its inverse: each end a Ritz value, so never above the truth.
     # Sizes below the step count close the Krylov space early; a zero pivot is singular.
     rng = np.random.default_rng(3)
+    estimate = jax.jit(jax.vmap(learner._triangular_cond))
     for p in (1, 2, 3, 5, 30, 120):
+        triangles = []
         for decades in (0.0, 3.0, 8.0, 12.0):
             U, _ = np.linalg.qr(rng.standard_normal((p + 10, p)))
             V, _ = np.linalg.qr(rng.standard_normal((p, p)))
             T = np.linalg.qr((U * np.logspace(0.0, -decades, p)) @ V.T, mode="r")
-            T = T / np.linalg.norm(T, axis=0)  # unit columns, as the learner's triangles
-            exact = np.linalg.cond(T)
-            estimate = float(learner._triangular_cond(jnp.asarray(T)))
-            assert 0.9 * exact <= estimate <= exact * (1.0 + 1e-9), (p, decades, estimate, exact)
-    singular = np.triu(rng.standard_normal((6, 6)))
-    singular[3, 3] = 0.0
-    assert np.isinf(float(learner._triangular_cond(jnp.asarray(singular))))
+            triangles.append(T / np.linalg.norm(T, axis=0))  # unit columns, as the learner's triangles
+        if p == 5:
+            triangles.append(np.triu(rng.standard_normal((5, 5))) * (1.0 - np.eye(5)[2]))  # a zero pivot
+        got = np.asarray(estimate(jnp.asarray(np.stack(triangles))))
+        exact = np.array([np.linalg.cond(T) for T in triangles[:4]])
+        assert np.all((0.9 * exact <= got[:4]) & (got[:4] <= exact * (1.0 + 1e-9))), (p, got, exact)
+        assert p != 5 or np.isinf(got[4])

@@ -398,17 +398,16 @@ def test_siso_abscissa_holds_at_the_corners_of_the_worst_case_box():
     expected = np.array(expected)
     got = np.asarray(oracle.siso_abscissa(A, B, C, 100.0, 1.0, gamma))
     assert np.all(np.abs(got - expected) <= 1e-9 * (1.0 + np.abs(expected))), np.max(np.abs(got - expected))
-    # And γ_c itself, against the CARE's route, on these plants and on the search's false minimum.
+    # And γ_c itself, against the CARE's route, on these plants and on the search's false minimum (last).
+    a1, a2, b, a3, a4, a5 = -4e-4, -59.99917107509255, 5.968376468359216e-4, -5.00001, -5e-7, -1.264139654603162e-3
+    A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]])  # the search's y channel
+    plants.append((A, np.array([[0.0], [b], [0.0], [0.0]]), np.eye(4)[2:3]))
     A, B, C = (np.stack([plant[k] for plant in plants]) for k in range(3))
     Q, R = np.full((len(plants), 1, 1), 100.0), np.ones((len(plants), 1, 1))
     by_care, by_siso = (np.asarray(oracle.critical_discount(A, B, C, Q, R, margin=m)) for m in ("care", "siso"))
     assert np.array_equal(np.isinf(by_care), np.isinf(by_siso)) and np.isfinite(by_care).sum() >= 4
     np.testing.assert_allclose(by_siso[np.isfinite(by_care)], by_care[np.isfinite(by_care)], rtol=1e-9)
-    a1, a2, b, a3, a4, a5 = -4e-4, -59.99917107509255, 5.968376468359216e-4, -5.00001, -5e-7, -1.264139654603162e-3
-    A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]])  # the search's y channel
-    B, C = np.array([[0.0], [b], [0.0], [0.0]]), np.eye(4)[2:3]
-    by_care, by_siso = (float(oracle.critical_discount(A, B, C, Q[0], R[0], margin=m)) for m in ("care", "siso"))
-    assert by_care == pytest.approx(0.0976599, rel=1e-5) and by_siso == pytest.approx(by_care, rel=1e-9)
+    assert by_care[-1] == pytest.approx(0.0976599, rel=1e-5)
 
 
 def sweep_follower(draw: int, follower: int):
