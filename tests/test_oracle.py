@@ -366,6 +366,12 @@ def test_siso_abscissa_matches_scipys_care_gain():
     assert np.any(expected > 0) and np.any(expected < 0)  # both sides of the boundary are in the sample
 
 
+def lateral_channel(a1, a2, b, a3, a4, a5):
+    """(A, B, C) of one lateral channel [θ, θ̇, p, ṗ] of eqs. (1)-(2), observed at its position."""
+    A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]], dtype=float)
+    return A, np.array([[0.0], [b], [0.0], [0.0]]), np.eye(4)[2:3]
+
+
 def box_corner_lateral_channels(rng, count: int):
     """Lateral channels (A, B, C) with each parameter at a face of the worst-case search's box (EDGE inside
     it) or uniform inside: gains near 0, modes from 1e-6 to 60 s⁻¹ apart."""
@@ -376,9 +382,7 @@ def box_corner_lateral_channels(rng, count: int):
     plants = []
     for _ in range(count):
         u = rng.choice([worst_case.EDGE, 1.0 - worst_case.EDGE, rng.uniform()], size=6)
-        a1, a2, b, a3, a4, a5 = low + u * (high - low)
-        A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]], dtype=float)
-        plants.append((A, np.array([[0.0], [b], [0.0], [0.0]]), np.eye(4)[2:3]))
+        plants.append(lateral_channel(*(low + u * (high - low))))
     return plants
 
 
@@ -399,9 +403,8 @@ def test_siso_abscissa_holds_at_the_corners_of_the_worst_case_box():
     got = np.asarray(oracle.siso_abscissa(A, B, C, 100.0, 1.0, gamma))
     assert np.all(np.abs(got - expected) <= 1e-9 * (1.0 + np.abs(expected))), np.max(np.abs(got - expected))
     # And γ_c itself, against the CARE's route, on these plants and on the search's false minimum (last).
-    a1, a2, b, a3, a4, a5 = -4e-4, -59.99917107509255, 5.968376468359216e-4, -5.00001, -5e-7, -1.264139654603162e-3
-    A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]])  # the search's y channel
-    plants.append((A, np.array([[0.0], [b], [0.0], [0.0]]), np.eye(4)[2:3]))
+    search_y = (-4e-4, -59.99917107509255, 5.968376468359216e-4, -5.00001, -5e-7, -1.264139654603162e-3)
+    plants.append(lateral_channel(*search_y))
     A, B, C = (np.stack([plant[k] for plant in plants]) for k in range(3))
     Q, R = np.full((len(plants), 1, 1), 100.0), np.ones((len(plants), 1, 1))
     by_care, by_siso = (np.asarray(oracle.critical_discount(A, B, C, Q, R, margin=m)) for m in ("care", "siso"))
