@@ -225,49 +225,58 @@ def _data_matrix(data: BellmanData):
     return jnp.concatenate([data.delta_xx * w2, U, data.int_xx * w2, data.int_cost[:, None]], axis=1)
 
 
+def _all_finite(Z, data: BellmanData):
+    """Whether the data matrix Z and the flight's largest |X| are finite, by one reduction over Z (a NaN or an
+    inf makes its largest |entry| so; an array of isfinite(Z) costs 0.3 ms a 290-unknown problem)."""
+    return jnp.isfinite(jnp.max(jnp.abs(Z))) & jnp.isfinite(data.max_abs_state)
+
+
 def _column_scale(M):
     norms = jnp.linalg.norm(M, axis=0)
     return jnp.where(norms > 0, norms, 1.0)
 
 
 def _symmetric_rows(cols, n: int):
-    """Row r of ``cols [r, nv]`` is vech2(S_r) of a symmetric S_r; returns S_r[p, q] at ``[p, r, q]``.
+    """Row r of ``cols [r, nv]`` is vech2(S_r) of a symmetric S_r; returns S_r[p, q] at ``[p, q, r]``.
 
-    The layout makes ⟨S_r, Kᵀ H⟩'s coefficient of H one matrix product, K @ ·, for all rows.
-    Built by a gather (a scatter, as in unvech, is much slower on CPU).
+    The layout makes ⟨S_r, Kᵀ H⟩'s coefficient of vec(H), (K S_r)[a, q], one matrix product,
+    K @ ·, for all rows, and leaves it in the layout the gain block's QR reads (:func:`_gain_columns`).
+    Built by a gather of whole rows of the transposed columns (a scatter, as in unvech, or a
+    gather of columns is much slower on CPU).
     """
     rows, cols_ = vech_indices(n)
     position = np.zeros((n, n), dtype=np.int32)
     position[rows, cols_] = position[cols_, rows] = np.arange(rows.size)
-    full = jnp.take(cols / off_diagonal_weights(n), position.reshape(-1), axis=1)  # [r, n*n]
-    return jnp.swapaxes(full.reshape(-1, n, n), 0, 1)
+    S = jnp.take((cols / off_diagonal_weights(n)).T, position.reshape(-1), axis=0, mode="clip")
+    return S.reshape(n, n, -1)
 
 
 class _Rows(NamedTuple):
     """Rows laid out like Z, split by block once (slicing inside the iteration would copy them every step)."""
 
     D: jax.Array  # [r, nv]    vech2(δ) columns
-    U: jax.Array  # [r, m n]   vec(Ixuᵀ) columns
-    I: jax.Array  # [r, nv]    vech2(Ixx) columns
+    U_t: jax.Array  # [m n, r]   vec(Ixuᵀ) columns, transposed (as _gain_columns returns the gain block)
     cost: jax.Array  # [r]     Ic
-    S: jax.Array  # [n, r, n]  _symmetric_rows(I)
+    S: jax.Array  # [n, n, r]  _symmetric_rows of the vech2(Ixx) columns
 
     @classmethod
     def split(cls, Zrows, n: int, m: int) -> _Rows:
         nv = vech_size(n)
-        I = Zrows[:, nv + m * n : -1]
-        return cls(Zrows[:, :nv], Zrows[:, nv : nv + m * n], I, Zrows[:, -1], _symmetric_rows(I, n))
+        S = _symmetric_rows(Zrows[:, nv + m * n : -1], n)
+        return cls(Zrows[:, :nv], Zrows[:, nv : nv + m * n].T, Zrows[:, -1], S)
 
 
 def _gain_columns(rows: _Rows, K, R):
-    """The gain block of eq. (28) and its right-hand side on ``rows``.
+    """The gain block of eq. (28) and its right-hand side on ``rows``, the block transposed.
 
-    Returns ``(M_H [r, m n], b [r])``: M_H = 2 (vec(Ixuᵀ) - coefficient of vec(H) in ⟨K S_r, H⟩),
-    b = -(Ic + ⟨KᵀRK, S_r⟩).
+    Returns ``(M_Hᵀ [m n, r], b [r])``: M_H = 2 (vec(Ixuᵀ) - coefficient of vec(H) in ⟨K S_r, H⟩),
+    b = -(Ic + ⟨KᵀRK, S_r⟩), with ⟨KᵀRK, S_r⟩ = ⟨K S_r, R K⟩ read off the same coefficients.
+    M_Hᵀ in row-major order is M_H in column-major order, the layout LAPACK's QR reads, so the
+    block is not transposed in every iteration (bench/README.md).
     """
     m, n = K.shape
-    coeff = jnp.swapaxes((K @ rows.S.reshape(n, -1)).reshape(m, -1, n), 0, 1).reshape(-1, m * n)  # [r, a*n + q]
-    return 2.0 * (rows.U - coeff), -(rows.cost + rows.I @ vech(K.T @ R @ K))
+    coeff_t = (K @ rows.S.reshape(n, -1)).reshape(m * n, -1)  # [a*n + q, r] = (K S_r)[a, q]
+    return 2.0 * (rows.U_t - coeff_t), -(rows.cost + (R @ K).reshape(-1) @ coeff_t)
 
 
 def regressor(data: BellmanData, K, R) -> tuple[jax.Array, jax.Array]:
@@ -279,8 +288,8 @@ def regressor(data: BellmanData, K, R) -> tuple[jax.Array, jax.Array]:
     """
     m, n = K.shape
     rows = _Rows.split(_data_matrix(data), n, m)
-    M_H, b = _gain_columns(rows, K, R)
-    return jnp.concatenate([rows.D, M_H], axis=1), b
+    M_H_t, b = _gain_columns(rows, K, R)
+    return jnp.concatenate([rows.D, M_H_t.T], axis=1), b
 
 
 def _triangular_cond(T):
@@ -350,10 +359,9 @@ def _reduced(data: BellmanData):
     nv = data.delta_xx.shape[-1]
     n, m = data.int_xu.shape[-2:]
     Z = _data_matrix(data)
-    finite = jnp.all(jnp.isfinite(Z)) & jnp.isfinite(data.max_abs_state)
-    Z = jnp.where(finite, Z, 0.0)
-    s = _column_scale(Z)
-    Rz = jnp.linalg.qr(Z / s, mode="r")  # [min(N, width), width]
+    finite = _all_finite(Z, data)
+    s = jnp.where(finite, _column_scale(Z), 1.0)  # Z is zeroed where not finite: the factorisation stays finite
+    Rz = jnp.linalg.qr(jnp.where(finite, Z / s, 0.0), mode="r")  # [min(N, width), width]
     # The triangle T(K) needs at least p + 1 rows: pad with zero rows (equations 0 = 0) if N is smaller.
     height = max(Rz.shape[0], nv + m * n + 1)
     Rz = jnp.zeros((height, Z.shape[1]), Z.dtype).at[: Rz.shape[0]].set(Rz)
@@ -363,20 +371,22 @@ def _reduced(data: BellmanData):
 
 def _triangle(top: _Rows, bottom: _Rows, K, R) -> _Triangle:
     mn = K.size
-    M_top, b_top = _gain_columns(top, K, R)
-    M_bottom, b_bottom = _gain_columns(bottom, K, R)
+    M_top_t, b_top = _gain_columns(top, K, R)
+    M_bottom_t, b_bottom = _gain_columns(bottom, K, R)
     nv = top.D.shape[0]
     c_D = _column_scale(top.D)
-    c_H = jnp.sqrt(_column_scale(M_top) ** 2 + _column_scale(M_bottom) ** 2)
-    Rb = _gain_qr(M_bottom, b_bottom, c_H)  # [m n + 1, m n + 1]: _reduced leaves p + 1 rows at least
-    T = jnp.block([[top.D / c_D, M_top / c_H], [jnp.zeros((mn, nv), top.D.dtype), Rb[:mn, :mn]]])
+    c_H = jnp.sqrt(_column_scale(M_top_t.T) ** 2 + _column_scale(M_bottom_t.T) ** 2)
+    Rb = _gain_qr(M_bottom_t, b_bottom, c_H)  # [m n + 1, m n + 1]: _reduced leaves p + 1 rows at least
+    T = jnp.block([[top.D / c_D, M_top_t.T / c_H], [jnp.zeros((mn, nv), top.D.dtype), Rb[:mn, :mn]]])
     b_norm = jnp.sqrt(jnp.sum(b_top**2) + jnp.sum(b_bottom**2))
     return _Triangle(T, jnp.concatenate([b_top, Rb[:mn, mn]]), jnp.concatenate([c_D, c_H]), jnp.abs(Rb[mn, mn]), b_norm)
 
 
-def _gain_qr(M_H, b, c):
-    """R of the Householder QR of [M_H / c | b]: the gain block made triangular, with Qᵀb in its last column."""
-    return jnp.linalg.qr(jnp.concatenate([M_H / c, b[:, None]], axis=1), mode="r")
+def _gain_qr(M_H_t, b, c=None):
+    """R of the Householder QR of [M_H / c | b] (``M_H_t`` = M_Hᵀ; unscaled without ``c``): the gain block made
+    triangular, with Qᵀb in its last column."""
+    scaled = M_H_t if c is None else M_H_t / c[:, None]
+    return jnp.linalg.qr(jnp.concatenate([scaled, b[None, :]], axis=0).T, mode="r")
 
 
 def _solve_triangle(tri: _Triangle, nv: int, eliminate, rtol):
@@ -412,13 +422,14 @@ def _improved_gain(bottom: _Rows, K, R):
 
     Valid when the value block is well conditioned and the gain block is not singular; where
     it is, the result is not finite or the verdict finds the gain undetermined, and the
-    iteration is redone by minimum-norm solves (:func:`_learn_qr`).
+    iteration is redone by minimum-norm solves (:func:`_learn_qr`). The columns are not scaled here:
+    Householder QR and back substitution are invariant to column scaling up to roundoff, and their
+    norms cost a fifth of the step (bench/README.md); the verdict is read off the scaled triangle.
     """
     mn = K.size
-    M_H, b = _gain_columns(bottom, K, R)
-    c = _column_scale(M_H)
-    Rb = _gain_qr(M_H, b, c)
-    return jsl.solve_triangular(Rb[:mn, :mn], Rb[:mn, mn], lower=False) / c
+    M_H_t, b = _gain_columns(bottom, K, R)
+    Rb = _gain_qr(M_H_t, b)
+    return jsl.solve_triangular(Rb[:mn, :mn], Rb[:mn, mn], lower=False)
 
 
 def _triangle_residual(tri: _Triangle, theta):
@@ -518,8 +529,10 @@ class _Verdict(NamedTuple):
 
 def _noise_level(residual_norm, dof):
     """The rows' error level σ from the fit's residual over its ``dof`` spare rows, at its upper confidence
-    bound (see NOISE_LEVEL_CONFIDENCE); infinite without spare rows."""
-    return _noise_level_factor(dof) * residual_norm / jnp.sqrt(jnp.maximum(dof, 1).astype(residual_norm.dtype))
+    bound (see NOISE_LEVEL_CONFIDENCE); infinite without spare rows, whatever the residual (an exact fit of
+    as many rows as unknowns has residual 0, and 0 × ∞ would be NaN)."""
+    sigma = _noise_level_factor(dof) * residual_norm / jnp.sqrt(jnp.maximum(dof, 1).astype(residual_norm.dtype))
+    return jnp.where(dof > 0, sigma, jnp.inf)
 
 
 def _triangle_value_sd(tri: _Triangle, residual_norm, dof: int):
@@ -593,7 +606,8 @@ def _verdict_from_triangle(tri: _Triangle, rows_used: int, K, R, nv: int, rtol, 
 def _decide(finite, diverged, admissible, verdict: _Verdict, change, tol, accuracy, K):
     """The status of one problem: the single place where it is decided (precedence of Status)."""
     status = jnp.where(change <= tol, Status.CONVERGED, Status.ITERATION_CAP)
-    status = jnp.where(verdict.error_estimate > accuracy, Status.ILL_CONDITIONED, status)
+    # not "> accuracy": an error estimate that is NaN must not leave a gain converged
+    status = jnp.where(~(verdict.error_estimate <= accuracy), Status.ILL_CONDITIONED, status)
     status = jnp.where(jnp.all(verdict.identifiable), status, Status.RANK_DEFICIENT)
     status = jnp.where(admissible, status, Status.NOT_ADMISSIBLE)
     diverged = diverged | (jnp.linalg.norm(K) >= DIVERGENCE_LIMIT)
@@ -703,7 +717,7 @@ def _learn_svd(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol,
     """
     nv = data.delta_xx.shape[-1]
     m, n = K0.shape
-    finite = jnp.all(jnp.isfinite(_data_matrix(data))) & jnp.isfinite(data.max_abs_state)
+    finite = _all_finite(_data_matrix(data), data)
     clean = jax.tree.map(lambda x: jnp.where(finite, x, 0.0), data)
 
     def evaluate(K):

@@ -296,7 +296,7 @@ def _regulators(data: BellmanData, C, C_s, Q, R, gain: LearnResult, start_status
     # One problem at a time, as in the learner: every LAPACK call stays unbatched and in cache.
     Pi, Gamma, stats = jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), jax.lax.map(one, args))
     status = jnp.maximum(gain.status, start_status)
-    regulator_status = jnp.where(stats.error_estimate > accuracy, Status.ILL_CONDITIONED, Status.CONVERGED)
+    regulator_status = jnp.where(~(stats.error_estimate <= accuracy), Status.ILL_CONDITIONED, Status.CONVERGED)  # NaN too
     determined = (stats.sylvester_rank == stats.sylvester_unknowns) & (stats.regulator_rank == n * r)
     regulator_status = jnp.where(determined, regulator_status, Status.RANK_DEFICIENT)
     finite = jnp.all(jnp.isfinite(Pi), axis=(-2, -1)) & jnp.all(jnp.isfinite(Gamma), axis=(-2, -1))

@@ -96,15 +96,16 @@ def test_failures_stay_in_their_own_problem():
     data = rfjax.tracking.collect_tracking(params, PAPER_Q, [0.3], key=jax.random.PRNGKey(2), structure="full")
     R, K0 = jnp.asarray(PAPER_R), jnp.zeros((4, 20))
     clean = learner.learn(data, R, K0)
-    broken = data._replace(
-        int_cost=data.int_cost.at[1, 0, 5].set(jnp.nan),
-        max_abs_state=data.max_abs_state.at[2].set(1e12),
-    )
-    mixed = learner.learn(broken, R, K0)
-    assert list(np.asarray(mixed.status[:, 0])) == [Status.CONVERGED, Status.NON_FINITE, Status.DIVERGED]
-    assert np.all(np.isnan(mixed.K[1]))
-    for field in ("K", "P", "status"):
-        np.testing.assert_array_equal(getattr(mixed, field)[0], getattr(clean, field)[0])
+    diverged = data.max_abs_state.at[2].set(1e12)
+    for broken in (  # a NaN, or an infinity, anywhere in a problem's data makes it non-finite
+        data._replace(int_cost=data.int_cost.at[1, 0, 5].set(jnp.nan), max_abs_state=diverged),
+        data._replace(int_xx=data.int_xx.at[1, 0, 7, 3].set(-jnp.inf), max_abs_state=diverged),
+    ):
+        mixed = learner.learn(broken, R, K0)
+        assert list(np.asarray(mixed.status[:, 0])) == [Status.CONVERGED, Status.NON_FINITE, Status.DIVERGED]
+        assert np.all(np.isnan(mixed.K[1]))
+        for field in ("K", "P", "status"):
+            np.testing.assert_array_equal(getattr(mixed, field)[0], getattr(clean, field)[0])
 
 
 def test_vmap_equals_a_python_loop_and_svd_agrees_with_qr():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import rfjax
-from rfjax import rotorcraft
+from rfjax import learner, rotorcraft
 from rfjax.experiments import verdict_study
 from rfjax.learner import DEFAULT_ACCURACY, LearningError, Status
 
@@ -93,6 +93,23 @@ def test_random_plants_with_short_windows_are_not_converged_when_wrong():
     assert np.all(error[status == Status.CONVERGED] <= CONVERGED_BOUND * DEFAULT_ACCURACY)
     assert np.sum(error > 1e-4) >= 3  # the case still has teeth
     assert_rank_and_cond_agree(result, *verdict_study.numpy_verdicts(data, result.K, R))
+
+
+def test_without_spare_rows_the_error_is_unknown_even_where_the_fit_is_exact():
+    # As many rows as unknowns: nothing in the data shows their error. Seed 0's 2-state `short`
+    # family (7 rows, 7 unknowns) has a problem whose fit is exact, residual 0, gain error 2.4:
+    # 0 x inf made its error estimate NaN, which passed the accuracy test (NaN > accuracy is
+    # False) and only the admissibility check, which NaN also fails, kept it from `converged`.
+    sigma = learner._noise_level(jnp.zeros(3), jnp.asarray([0, 0, 4]))
+    assert np.isinf(sigma[0]) and np.isinf(sigma[1]) and sigma[2] == 0.0
+    nan_estimate = learner._Verdict(jnp.asarray(4), jnp.asarray(10.0), jnp.ones((2, 2), bool), jnp.asarray(True),
+                                    jnp.asarray(jnp.nan))  # fmt: skip
+    status = learner._decide(True, False, True, nan_estimate, jnp.asarray(0.0), 1e-9, DEFAULT_ACCURACY, jnp.eye(2))
+    assert int(status) == Status.ILL_CONDITIONED
+    rows = verdict_study.evaluate(verdict_study.family(0, 2, "short", 12), jax.random.PRNGKey(2001))
+    assert all(r["rows"] == r["unknowns"] for r in rows)
+    assert all(np.isinf(r["error_estimate"]) for r in rows)
+    assert all(r["status"] in ("ill-conditioned", "rank-deficient") for r in rows)
 
 
 def test_a_stiff_plant_on_a_short_window_is_rank_deficient_not_a_wrong_fixed_point():
