@@ -424,7 +424,7 @@ def _improved_gain(bottom: _Rows, K, R):
     it is, the result is not finite or the verdict finds the gain undetermined, and the
     iteration is redone by minimum-norm solves (:func:`_learn_qr`). The columns are not scaled here:
     Householder QR and back substitution are invariant to column scaling up to roundoff, and their
-    norms cost a fifth of the step (bench/README.md); the verdict is read off the scaled triangle.
+    norms cost up to a tenth of the step (bench/README.md); the verdict is read off the scaled triangle.
     """
     mn = K.size
     M_H_t, b = _gain_columns(bottom, K, R)
