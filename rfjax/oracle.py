@@ -49,6 +49,10 @@ _PSD_RTOL = 1e-8
 # two points lies at most about 1e-3 above them on the default study's followers.
 PEAK_REACH = 0.05
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+# siso_abscissa: a Markov parameter C Aᵏ B (k < n - 1) above this of ‖C‖ ‖A‖ᵏ ‖B‖ is a zero of the plant.
+# The rotorcraft's channels have exact zeros there; a plant given in other coordinates keeps them
+# to roundoff times the transformation's condition number.
+SISO_DEGREE_RTOL = 1e-10
 
 
 class CareStatus(enum.IntEnum):
@@ -476,8 +480,9 @@ def siso_abscissa(A, B, C, q, r, gamma) -> jax.Array:
     modes lie far apart, as at the edges of the worst-case search's box (α off by up to 1.6e-2).
     Against 40-digit eigenvalues of the Hamiltonian, for γ from 0.01 to 1000, it erred by at most
     2.7e-12 on 120 lateral channels at and near the corners of that box (the Hamiltonian route:
-    1.8e-7) and 5.3e-15 on 60 channels of sampled draws (1.7e-11). The relative degree is not
-    checked (the values may be traced): on a plant with zeros the result is wrong.
+    1.8e-7) and 5.3e-15 on 60 channels of sampled draws (1.7e-11). NaN for a plant whose relative
+    degree is below n (a Markov parameter C Aᵏ B, k < n - 1, above :data:`SISO_DEGREE_RTOL` of
+    ‖C‖ ‖A‖ᵏ ‖B‖): it has zeros, which the formula leaves out.
     ``A [..., n, n]``, ``B [..., n, 1]``, ``C [..., 1, n]``, ``q``, ``r``, ``gamma`` ``[...]``.
     """
 
@@ -489,19 +494,26 @@ def siso_abscissa(A, B, C, q, r, gamma) -> jax.Array:
 
 
 def _siso_plant(A, B, C):
-    """What :func:`siso_abscissa` needs of the plant at every γ: A's eigenvalues and N = C A^{n-1} B."""
+    """What :func:`siso_abscissa` needs of the plant at every γ: A's eigenvalues, N = C A^{n-1} B, and
+    whether the relative degree is n (every earlier Markov parameter C Aᵏ B zero to :data:`SISO_DEGREE_RTOL`)."""
     n = A.shape[-1]
-    return jnp.linalg.eigvals(A), (C @ jnp.linalg.matrix_power(A, n - 1) @ B)[0, 0]
+    A_norm, C_norm = jnp.linalg.norm(A), jnp.linalg.norm(C)  # Frobenius: ‖A‖_Fᵏ ≥ ‖Aᵏ‖
+    AkB, bound, full_degree = B, jnp.linalg.norm(B), jnp.asarray(True)
+    for _ in range(n - 1):
+        full_degree &= jnp.abs(C @ AkB)[0, 0] <= SISO_DEGREE_RTOL * C_norm * bound
+        AkB, bound = A @ AkB, bound * A_norm
+    return jnp.linalg.eigvals(A), (C @ AkB)[0, 0], full_degree
 
 
-def _siso_margin(eigenvalues, N, weight, gamma):
-    """α(γ) of :func:`siso_abscissa` from A's ``eigenvalues``, N and ``weight`` = q / r."""
+def _siso_margin(eigenvalues, N, full_degree, weight, gamma):
+    """α(γ) of :func:`siso_abscissa` from A's ``eigenvalues``, N and ``weight`` = q / r; NaN where the
+    relative degree is not full."""
     n = eigenvalues.shape[-1]
     c = 0.5 * gamma
     phi = _monic_polynomial(eigenvalues * (2.0 * c - eigenvalues)).real.at[0].add(weight * N * N)
     companion = jnp.zeros((n, n), phi.dtype).at[1:, :-1].set(jnp.eye(n - 1, dtype=phi.dtype)).at[:, -1].set(-phi[:-1])
     u = jnp.linalg.eigvals(companion)
-    return jnp.max((u / (c + jnp.sqrt(c * c - u))).real)
+    return jnp.where(full_degree, jnp.max((u / (c + jnp.sqrt(c * c - u))).real), jnp.nan)
 
 
 def _monic_polynomial(roots):
@@ -598,7 +610,8 @@ def critical_discount(
         f_hi = jnp.where(bump, f_top, margins[hi_index])
         bracketed = (unstable.any() | bump) & (first > 0)
         hi = _first_crossing(alpha, lo, hi, f_lo, f_hi, bracketed, root_steps)[0]
-        return jnp.where(~unstable.any() & ~bump, jnp.inf, jnp.where(first == 0, 0.0, hi))
+        gamma_c = jnp.where(~unstable.any() & ~bump, jnp.inf, jnp.where(first == 0, 0.0, hi))
+        return gamma_c if plant is None else jnp.where(plant[-1], gamma_c, jnp.nan)  # "siso": NaN as its margin
 
     batched = jnp.vectorize(one, signature="(n,n),(n,m),(p,n),(p,p),(m,m),()->()")
     return batched(A, B, C, Q, R, gamma_max)

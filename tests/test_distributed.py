@@ -3,7 +3,7 @@ single-process results byte for byte, after a SIGKILL too; and the options that 
 
 Cost: one compile of the sweep's step in this process (its persistent cache serves process 0
 of each job; process 1 compiles anew each time, as jax writes the cache from process 0 only),
-two two-process jobs and a one-process job (and one that stops before compiling). Every sweep here
+two two-process jobs and a resume in this process (and a job that stops before compiling). Every sweep here
 is 4 draws x 2 followers x 2 γ, one draw per chunk.
 """
 
@@ -91,9 +91,10 @@ def test_two_processes_match_one(reference, tmp_path, cache):
     assert chunks == [f"draws-{d:08d}-{d:08d}.npz" for d in range(4)]
 
 
-def test_sigkill_then_resume(reference, tmp_path, cache):
+def test_sigkill_then_resume(reference, tmp_path, monkeypatch, cache):
     """SIGKILL process 0 (the coordinator) once a chunk is written: process 1 ends too (DESIGN §6).
-    The command with --resume, here on one process, finishes the job with the single-process bytes."""
+    The command with --resume, here in this one process, not distributed, finishes the job with the
+    single-process bytes."""
     out = tmp_path / "killed"
     procs = start_job(out, cache)
     deadline = time.monotonic() + JOB_TIMEOUT
@@ -112,9 +113,8 @@ def test_sigkill_then_resume(reference, tmp_path, cache):
     assert survivor != 0, err[-3000:]  # it ended by itself, with an error
     finished = list((out / sweep.CHUNKS).glob("draws-*.npz"))
     assert 1 <= len(finished) < 4 and not (out / sweep.RESULTS).exists()
-    # One process: the manifest and the chunks do not depend on the count (and process 0 hits the cache).
-    for code, err in wait_job(start_job(out, cache, "--resume", processes=1)):
-        assert code == 0, err[-3000:]
+    # One process: the manifest and the chunks do not depend on the count (the reference's program serves).
+    assert main(monkeypatch, *SMALL, "--out", out, "--compile-cache", cache, "--resume") == 0
     assert (out / sweep.RESULTS).read_bytes() == (reference / sweep.RESULTS).read_bytes()
     assert not list((out / sweep.CHUNKS).glob(".tmp-*"))
     sessions = json.loads((out / sweep.SUMMARY).read_text())["timings"]["sessions"]

@@ -366,6 +366,38 @@ def test_siso_abscissa_matches_scipys_care_gain():
     assert np.any(expected > 0) and np.any(expected < 0)  # both sides of the boundary are in the sample
 
 
+def test_siso_abscissa_refuses_a_plant_with_zeros_and_keeps_one_in_other_coordinates():
+    """A zero (C Aᵏ B ≠ 0 for some k < n - 1) is left out of the return-difference formula: NaN there,
+    from siso_abscissa and critical_discount alike, never a wrong number. The same plants of full
+    relative degree given in random coordinates (T A T⁻¹, T B, C T⁻¹) still match scipy's CARE."""
+    rng = np.random.default_rng(3)
+    zeros, rotated, expected = [], [], []
+    for _ in range(6):
+        n = 4
+        A = np.diag(np.ones(n - 1), 1)
+        A[-1] = rng.uniform(-3.0, 3.0, n)
+        B, C = np.eye(n)[:, -1:], np.eye(n)[:1].copy()
+        with_zero = C.copy()
+        with_zero[0, 2] = rng.choice([1e-6, 1e-3, 1.0])  # C A B = that entry: relative degree 2 instead of 4
+        zeros.append((A, B, with_zero))
+        T = rng.normal(size=(n, n)) + 3.0 * np.eye(n)
+        T_inv = np.linalg.inv(T)
+        rotated.append((T @ A @ T_inv, T @ B, C @ T_inv))
+        P = sl.solve_continuous_are(A - 0.5 * np.eye(n), B, 10.0 * C.T @ C, np.eye(1))
+        expected.append(np.max(np.linalg.eigvals(A - B @ B.T @ P).real))
+    stack = lambda plants, k: np.stack([plant[k] for plant in plants])  # noqa: E731
+    ones = np.ones(len(zeros))
+    assert np.all(np.isnan(oracle.siso_abscissa(stack(zeros, 0), stack(zeros, 1), stack(zeros, 2), 10.0 * ones, ones, ones)))
+    got = oracle.siso_abscissa(stack(rotated, 0), stack(rotated, 1), stack(rotated, 2), 10.0 * ones, ones, ones)
+    np.testing.assert_allclose(got, expected, rtol=1e-8, atol=1e-10)
+    Q, R = 10.0 * np.eye(1), np.eye(1)
+    A, B, C = zeros[0]
+    assert np.isnan(oracle.critical_discount(A, B, C, Q, R, margin="siso"))
+    A, B, C = rotated[0]
+    by_siso, by_care = (float(oracle.critical_discount(A, B, C, Q, R, margin=m)) for m in ("siso", "care"))
+    assert np.isfinite(by_siso) and by_siso == pytest.approx(by_care, rel=1e-9)
+
+
 def lateral_channel(a1, a2, b, a3, a4, a5):
     """(A, B, C) of one lateral channel [θ, θ̇, p, ṗ] of eqs. (1)-(2), observed at its position."""
     A = np.array([[0, 1, 0, 0], [a1, a2, 0, 0], [0, 0, 0, 1], [a3, 0, a4, a5]], dtype=float)

@@ -335,8 +335,9 @@ def test_shards_merge_to_the_whole(reference, tmp_path, monkeypatch, cache):
     assert main(monkeypatch, "--merge", str(parts[0]), "--out", tmp_path / "half") == 2
 
 
-def test_resume_after_sigkill(reference, tmp_path, cache):
-    """SIGKILL while the second of three chunks is in flight; --resume completes it identically."""
+def test_resume_after_sigkill(reference, tmp_path, monkeypatch, cache):
+    """SIGKILL while the second of three chunks is in flight; --resume completes it identically (here in
+    this process, in chunks of 2: the chunk size of a resume is free, and the reference's program serves)."""
     out = tmp_path / "killed"
     proc = spawn(*SMALL[:-1], "--chunk", 1, "--out", out, "--compile-cache", cache,
                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -351,8 +352,7 @@ def test_resume_after_sigkill(reference, tmp_path, cache):
     assert "draws/s" in progress and "ETA" in progress
     finished = list((out / sweep.CHUNKS).glob("draws-*.npz"))
     assert 1 <= len(finished) < 3 and not (out / sweep.RESULTS).exists()
-    done = run_cli(*SMALL, "--chunk", 1, "--out", out, "--compile-cache", cache, "--resume")
-    assert done.returncode == 0, done.stderr
+    assert main(monkeypatch, *SMALL, "--chunk", 2, "--out", out, "--compile-cache", cache, "--resume") == 0
     assert (out / sweep.RESULTS).read_bytes() == (reference / sweep.RESULTS).read_bytes()
     assert not list((out / sweep.CHUNKS).glob(".tmp-*"))
 
