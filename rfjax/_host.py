@@ -17,8 +17,7 @@
   learner and certificate column was bit for bit the same and the oracle's gains moved in
   their last digits; the benchmark's channel gains and ``rfjax paper``'s numbers moved at
   roundoff, every status and verdict the same (bench/README.md, "The compiler's emitter").
-  The test suite compiles without LLVM's optimisations and keeps the fusion emitters there
-  (tests/conftest.py says why).
+  The test suite runs this build too (tests/conftest.py).
 
 Each is left alone when the caller has set it.
 """

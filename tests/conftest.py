@@ -1,34 +1,27 @@
 """Tests run in float64, as rfjax requires; switched on here, never inside the library.
 
-The host settings of the command line (``rfjax._host``: one BLAS thread, a larger XLA
-pool), made before any test starts JAX or loads LAPACK: with XLA's default pool two
-batched LAPACK kernels can deadlock, and threaded BLAS is 10-20x slower here.
+The tests run the build the command line runs: the host settings of ``rfjax._host`` (one
+BLAS thread, a larger XLA pool, XLA's elemental emitter), made before any test starts JAX or
+loads LAPACK. With XLA's default pool two batched LAPACK kernels can deadlock, and threaded
+BLAS is 10-20x slower here.
 
-XLA compiles the tests' programs without LLVM's optimisations: the suite's time is mostly
-compilation of small-batch programs (22 of 27 s in a group of the verdict family), which
-this halves (level 0: 11.7 s; with the expensive passes off too: 10.2 s); the results
-change at roundoff only (a small sweep: every column within 2e-10 relative of the optimised
-build, the gain errors of order 1e-9 themselves). At that level they keep XLA's fusion
-emitters, not the elemental emitter that rfjax._host chooses for the optimised build: there
-the elemental emitter rounds the same arithmetic differently from program to program, and
-tests that compare two programs see it (a zero noise against none, hoisted kernels against
-kernels in the loop, the regulator's errors in the sweep against learn_output_regulator:
-3.8e-9 against 2.8e-8). The optimised build with the elemental emitter keeps them (the
-learner's and certificate's columns of the default study bit for bit those of the fusion
-emitters). Subprocesses that tests start inherit the flags. Set XLA_FLAGS with another level
-to test that one.
+The suite's time is mostly compilation of small-batch programs. Until 2026-12-25 it compiled
+them without LLVM's optimisations and with XLA's fusion emitters, a build nobody else runs;
+the shipped build takes no longer. The small sweep's step took 29.5-50.9 s of compiler CPU
+time with it against 59.2-63.8 s with that one (runs of the same hours: the machine's speed
+drifts by half), and the whole suite 751 s against 715 s run one after the other (274
+tests; 569-838 s over that morning). Without LLVM's optimisations the elemental emitter
+compiles faster (10.4 s; the suite in 341 s), but it rounds the same arithmetic differently
+from one program to another, and three tests that compare two programs fail there (zero
+noise against none, and a batch's kernels before its loop against inside it, bit for bit;
+the regulator's errors in the sweep against learn_output_regulator's, 1e-3 apart). Set
+XLA_FLAGS to test another build: subprocesses that tests start inherit it.
 """
 
 import os
 
 from rfjax._host import configure_host
 
-flags = os.environ.get("XLA_FLAGS", "")
-if "xla_backend_optimization_level" not in flags:
-    flags += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        flags += " --xla_cpu_use_fusion_emitters=true"
-    os.environ["XLA_FLAGS"] = flags.strip()
 configure_host()
 
 import gc  # noqa: E402
