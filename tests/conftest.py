@@ -7,7 +7,7 @@ BLAS is 10-20x slower here.
 
 The suite's time is mostly compilation of small-batch programs. Until 2026-12-25 it compiled
 them without LLVM's optimisations and with XLA's fusion emitters, a build nobody else runs;
-the shipped build takes no longer. The small sweep's step took 29.5-50.9 s of compiler CPU
+the shipped build takes about as long. The small sweep's step took 29.5-50.9 s of compiler CPU
 time with it against 59.2-63.8 s with that one (runs of the same hours: the machine's speed
 drifts by half), and the whole suite 751 s against 715 s run one after the other (274
 tests; 569-838 s over that morning). Without LLVM's optimisations the elemental emitter
