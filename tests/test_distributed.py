@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sweep_cli import main
+from sweep_cli import PAUSED_RUNNER, main
 
 from rfjax import sweep
 from rfjax.sweep import distributed
@@ -47,19 +47,23 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_job(out, cache, *extra, processes: int = 2) -> list[subprocess.Popen]:
+def start_job(out, cache, *extra, processes: int = 2, pause_first: bool = False) -> list[subprocess.Popen]:
     """``processes`` fresh interpreters (never forked from this one) running ``rfjax sweep --distributed``
-    into ``out`` (or process i into ``out[i]``)."""
-    env = {k: v for k, v in os.environ.items() if k not in LAUNCHERS} | {"PYTHONPATH": str(ROOT)}
+    into ``out`` (or process i into ``out[i]``); with ``pause_first``, process 0 waits before writing its
+    second chunk, until it is killed (sweep_cli)."""
+    paths = os.pathsep.join(map(str, (ROOT, ROOT / "tests")))
+    env = {k: v for k, v in os.environ.items() if k not in LAUNCHERS} | {"PYTHONPATH": paths}
     address = f"localhost:{free_port()}"
     outs = out if isinstance(out, list) else [out] * processes
-    command = [sys.executable, "-m", "rfjax", "sweep", *SMALL, "--compile-cache", cache, *extra]
-    command += ["--distributed", "--coordinator", address, "--num-processes", str(processes)]
+    arguments = ["sweep", *SMALL, "--compile-cache", cache, *extra]
+    arguments += ["--distributed", "--coordinator", address, "--num-processes", str(processes)]
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
-    return [
-        subprocess.Popen([*command, "--out", str(outs[i]), "--process-id", str(i)], env=env, cwd=ROOT, **pipes)
-        for i in range(processes)
-    ]
+
+    def command(i):
+        runner = ["-c", PAUSED_RUNNER] if pause_first and i == 0 else ["-m", "rfjax"]
+        return [sys.executable, *runner, *arguments, "--out", str(outs[i]), "--process-id", str(i)]
+
+    return [subprocess.Popen(command(i), env=env, cwd=ROOT, **pipes) for i in range(processes)]
 
 
 def wait_job(procs, timeout=JOB_TIMEOUT) -> list[tuple[int, str]]:
@@ -92,11 +96,12 @@ def test_two_processes_match_one(reference, tmp_path, cache):
 
 
 def test_sigkill_then_resume(reference, tmp_path, monkeypatch, cache):
-    """SIGKILL process 0 (the coordinator) once a chunk is written: process 1 ends too (DESIGN §6).
+    """SIGKILL process 0 (the coordinator) once a chunk is written, while it holds its second (it waits
+    there: sweep_cli): process 1 ends too (DESIGN §6).
     The command with --resume, here in this one process, not distributed, finishes the job with the
     single-process bytes."""
     out = tmp_path / "killed"
-    procs = start_job(out, cache)
+    procs = start_job(out, cache, pause_first=True)
     deadline = time.monotonic() + JOB_TIMEOUT
     try:
         while not list((out / sweep.CHUNKS).glob("draws-*.npz")):

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from sweep_cli import main
+from sweep_cli import PAUSED_RUNNER, main
 
 from rfjax import rotorcraft, sweep
 from rfjax._defaults import GAMMA_MAX
@@ -46,9 +46,9 @@ RUNNER = "import sys, rfjax.cli as c; c.COMMANDS = {'sweep': c.COMMANDS['sweep']
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def spawn(*args, env=None, **kwargs) -> subprocess.Popen:
-    full_env = dict(os.environ, **(env or {}), PYTHONPATH=str(ROOT))
-    return subprocess.Popen([sys.executable, "-c", RUNNER, "sweep", *map(str, args)], env=full_env, cwd=ROOT, **kwargs)
+def spawn(*args, env=None, runner=RUNNER, **kwargs) -> subprocess.Popen:
+    full_env = dict(os.environ, **(env or {}), PYTHONPATH=os.pathsep.join(map(str, (ROOT, ROOT / "tests"))))
+    return subprocess.Popen([sys.executable, "-c", runner, "sweep", *map(str, args)], env=full_env, cwd=ROOT, **kwargs)
 
 
 def run_cli(*args, env=None, timeout=600) -> subprocess.CompletedProcess:
@@ -336,10 +336,11 @@ def test_shards_merge_to_the_whole(reference, tmp_path, monkeypatch, cache):
 
 
 def test_resume_after_sigkill(reference, tmp_path, monkeypatch, cache):
-    """SIGKILL while the second of three chunks is in flight; --resume completes it identically (here in
-    this process, in chunks of 2: the chunk size of a resume is free, and the reference's program serves)."""
+    """SIGKILL while the second of three chunks is in flight (the process waits there: sweep_cli); --resume
+    completes it identically (here in this process, in chunks of 2: the chunk size of a resume is free,
+    and the reference's program serves)."""
     out = tmp_path / "killed"
-    proc = spawn(*SMALL[:-1], "--chunk", 1, "--out", out, "--compile-cache", cache,
+    proc = spawn(*SMALL[:-1], "--chunk", 1, "--out", out, "--compile-cache", cache, runner=PAUSED_RUNNER,
                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
     deadline = time.monotonic() + 300
     while not list((out / sweep.CHUNKS).glob("draws-*.npz")):
@@ -351,7 +352,7 @@ def test_resume_after_sigkill(reference, tmp_path, monkeypatch, cache):
     _, progress = proc.communicate()
     assert "draws/s" in progress and "ETA" in progress
     finished = list((out / sweep.CHUNKS).glob("draws-*.npz"))
-    assert 1 <= len(finished) < 3 and not (out / sweep.RESULTS).exists()
+    assert len(finished) == 1 and not (out / sweep.RESULTS).exists()
     assert main(monkeypatch, *SMALL, "--chunk", 2, "--out", out, "--compile-cache", cache, "--resume") == 0
     assert (out / sweep.RESULTS).read_bytes() == (reference / sweep.RESULTS).read_bytes()
     assert not list((out / sweep.CHUNKS).glob(".tmp-*"))
