@@ -1,17 +1,20 @@
 """The sweep command as the sweep's tests call it: in this process, only the sweep's module loaded; and
 a sweep process that a test kills with a chunk written and the next one in flight."""
 
+import os
 import threading
+from pathlib import Path
 
 import rfjax.cli as cli
 from rfjax.sweep import driver
 
-# ``python -c`` code for a child process: ``rfjax sweep ARGS`` that stops before writing its second
-# chunk file, until it is killed (the child needs this folder on its PYTHONPATH).
-PAUSED_RUNNER = (
-    "import sys, sweep_cli, rfjax.cli as c; sweep_cli.pause_before_second_chunk(); "
-    "c.COMMANDS = {'sweep': c.COMMANDS['sweep']}; sys.exit(c.main(sys.argv[1:]))"
-)
+ROOT = Path(__file__).resolve().parents[1]
+# A child process's PYTHONPATH: the repository, and this folder for PAUSED_RUNNER.
+CHILD_PYTHONPATH = os.pathsep.join(map(str, (ROOT, ROOT / "tests")))
+# ``python -c`` code for a child process: ``rfjax sweep ARGS`` with only the sweep's module loaded; and
+# the same stopping before it writes its second chunk file, until it is killed.
+RUNNER = "import sys, rfjax.cli as c; c.COMMANDS = {'sweep': c.COMMANDS['sweep']}; sys.exit(c.main(sys.argv[1:]))"
+PAUSED_RUNNER = "import sweep_cli; sweep_cli.pause_before_second_chunk(); " + RUNNER
 
 
 def main(monkeypatch, *args) -> int:

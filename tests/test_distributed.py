@@ -16,17 +16,15 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from sweep_cli import PAUSED_RUNNER, main
+from sweep_cli import CHILD_PYTHONPATH, PAUSED_RUNNER, ROOT, main
 
 from rfjax import sweep
 from rfjax.sweep import distributed
 
 SMALL = ["--draws", "4", "--followers", "2", "--gammas", "3,12", "--seed", "1", "--chunk", "1", "--quiet"]
-ROOT = Path(__file__).resolve().parents[1]
 LAUNCHERS = ("SLURM_JOB_ID", "OMPI_MCA_orte_hnp_uri", "KUBERNETES_SERVICE_HOST")
 JOB_TIMEOUT = 300
 NO_LAUNCHER = "--distributed: no cluster launcher detected (SLURM, Open MPI, Kubernetes)"
@@ -51,8 +49,7 @@ def start_job(out, cache, *extra, processes: int = 2, pause_first: bool = False)
     """``processes`` fresh interpreters (never forked from this one) running ``rfjax sweep --distributed``
     into ``out`` (or process i into ``out[i]``); with ``pause_first``, process 0 waits before writing its
     second chunk, until it is killed (sweep_cli)."""
-    paths = os.pathsep.join(map(str, (ROOT, ROOT / "tests")))
-    env = {k: v for k, v in os.environ.items() if k not in LAUNCHERS} | {"PYTHONPATH": paths}
+    env = {k: v for k, v in os.environ.items() if k not in LAUNCHERS} | {"PYTHONPATH": CHILD_PYTHONPATH}
     address = f"localhost:{free_port()}"
     outs = out if isinstance(out, list) else [out] * processes
     arguments = ["sweep", *SMALL, "--compile-cache", cache, *extra]

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from sweep_cli import PAUSED_RUNNER, main
+from sweep_cli import CHILD_PYTHONPATH, PAUSED_RUNNER, ROOT, RUNNER, main
 
 from rfjax import rotorcraft, sweep
 from rfjax._defaults import GAMMA_MAX
@@ -41,13 +41,10 @@ from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_BLOCKS, learn_tracking
 
 GAMMAS = (3.0, 12.0)  # straddles the γ_c of slow-attitude followers (≈ 5-15)
 SMALL = ["--draws", "3", "--followers", "2", "--gammas", "3,12", "--seed", "1", "--quiet"]
-# Only the sweep command: the sibling commands' modules are not needed here.
-RUNNER = "import sys, rfjax.cli as c; c.COMMANDS = {'sweep': c.COMMANDS['sweep']}; sys.exit(c.main(sys.argv[1:]))"
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def spawn(*args, env=None, runner=RUNNER, **kwargs) -> subprocess.Popen:
-    full_env = dict(os.environ, **(env or {}), PYTHONPATH=os.pathsep.join(map(str, (ROOT, ROOT / "tests"))))
+    full_env = dict(os.environ, **(env or {}), PYTHONPATH=CHILD_PYTHONPATH)
     return subprocess.Popen([sys.executable, "-c", runner, "sweep", *map(str, args)], env=full_env, cwd=ROOT, **kwargs)
 
 
