@@ -17,7 +17,7 @@
   learner and certificate column was bit for bit the same and the oracle's gains moved in
   their last digits; the benchmark's channel gains and ``rfjax paper``'s numbers moved at
   roundoff, every status and verdict the same (bench/README.md, "The compiler's emitter").
-  The test suite runs this build too (tests/conftest.py).
+  The test suite uses this emitter without LLVM's optimisations (tests/conftest.py).
 
 Each is left alone when the caller has set it.
 """

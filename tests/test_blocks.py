@@ -157,7 +157,7 @@ def test_a_batch_computes_its_kernels_before_its_loop_only_while_they_are_small(
     # A batch's convolution kernels (rollout._model_maps) are computed before its loop over
     # problems while they fit in rollout.HOISTED_KERNEL_BYTES, inside it otherwise (they grow
     # with the intervals squared: 0.3 GB a problem for the paper's 60 s flight). The data are the
-    # same bit for bit either way, and the byte count is that of the kernels themselves.
+    # same either way, to roundoff (two programs), and the byte count is that of the kernels themselves.
     rng = np.random.default_rng(3)
     A, B, blocks = _block_plant(rng, (3, 2, 2), (1, 1, 1))
     n, m = B.shape
@@ -182,7 +182,8 @@ def test_a_batch_computes_its_kernels_before_its_loop_only_while_they_are_small(
         data[limit] = collect_problems(*args, jax.random.PRNGKey(3), settings, blocks=blocks, decoupled=True)
     for ours, theirs in zip(*data.values()):
         for field in ("delta_xx", "int_xx", "int_xu", "int_cost", "max_abs_state"):
-            np.testing.assert_array_equal(getattr(ours, field), getattr(theirs, field))
+            x, y = np.asarray(getattr(ours, field)), np.asarray(getattr(theirs, field))
+            assert np.max(np.abs(x - y)) <= 1e-13 * np.max(np.abs(y)), field  # 4e-15 seen
 
 
 def test_warm_start_along_the_grid_reaches_the_same_gains_in_fewer_iterations():

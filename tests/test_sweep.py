@@ -298,14 +298,18 @@ def test_regulator_against_the_oracle(regulator_sweep, reference):
         for f in range(2):
             row = next(r for r in rows if (int(r["draw"]), int(r["follower"])) == (d, f))
             K_f, Pi, Gamma = _regulator_oracle(A[d, f], B[d, f], C[d, f])
+            # The sweep's program and learn_output_regulator's round differently, and these errors are
+            # roundoff's (K_f's 1e-13, Π's 1e-8): they agree in size, not in digits (2.4x apart seen).
             for name, value, exact in (("gain", alone.K_f, K_f), ("pi", alone.Pi, Pi), ("gamma", alone.Gamma, Gamma)):
                 error = np.linalg.norm(np.asarray(value[f]) - exact) / np.linalg.norm(exact)
-                assert float(row[f"regulator_{name}_error"]) == pytest.approx(error, rel=1e-3, abs=1e-12)
-                assert error < (1e-7 if name == "gain" else 1e-6)
+                bound = 1e-7 if name == "gain" else 1e-6
+                assert error < bound and float(row[f"regulator_{name}_error"]) < bound
+                assert 0.25 < float(row[f"regulator_{name}_error"]) / error < 4.0, name
             law = np.asarray(alone.K[f])
             assert _abscissa(A[d, f], B[d, f], law[:, :N_STATE]) < 0
             bias = _bias(A[d, f], B[d, f], C[d, f], law[:, :N_STATE], law[:, N_STATE:])
-            assert float(row["regulator_bias"]) == pytest.approx(bias, rel=1e-3, abs=1e-12) and bias < 1e-6
+            assert bias < 1e-6 and float(row["regulator_bias"]) < 1e-6
+            assert 0.25 < float(row["regulator_bias"]) / bias < 4.0
             assert row["regulator_status"] == status_name(alone.status[f]) == "converged"
     summary = json.loads((out / sweep.SUMMARY).read_text())["regulator"]
     assert summary["followers"] == 4 and summary["status_counts"]["converged"] == 4

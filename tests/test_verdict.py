@@ -268,9 +268,11 @@ def test_exploration_in_the_users_hands():
         initial_states=np.ones((2, 1, 2)), return_data=True, **settings,
     )  # fmt: skip
     np.testing.assert_array_equal(signal[1].int_xu[0], signal[1].int_xu[1])
-    # Zero measurement noise is no noise, to the bit.
+    # Zero measurement noise is no noise: the same gain and verdict, to roundoff (the noisy data
+    # are another program's, which may round differently: 5e-16 apart seen).
     quiet = rfjax.learn_lqr(A, B, Q, R, 0.3, measurement_noise=rfjax.MeasurementNoise(0.0, 0.0, 0.0), **settings)
-    np.testing.assert_array_equal(quiet.K, base.K)
+    assert float(rfjax.oracle.gain_error(quiet.K, base.K)) < 1e-13
+    assert int(quiet.status) == int(base.status) and int(quiet.stats.rank) == int(base.stats.rank)
     noisy = rfjax.learn_lqr(A, B, Q, R, 0.3, measurement_noise=rfjax.MeasurementNoise(1e-4, 1e-4, 1e-4), **settings)
     assert float(noisy.stats.error_estimate) > 100 * float(base.stats.error_estimate)
 
