@@ -9,7 +9,7 @@ import rfjax.cli as cli
 from rfjax.sweep import driver
 
 ROOT = Path(__file__).resolve().parents[1]
-# A child process's PYTHONPATH: the repository, and this folder for PAUSED_RUNNER.
+# A child process's PYTHONPATH: the repository, and this folder (PAUSED_RUNNER imports sweep_cli, test_host its own module).
 CHILD_PYTHONPATH = os.pathsep.join(map(str, (ROOT, ROOT / "tests")))
 # ``python -c`` code for a child process: ``rfjax sweep ARGS`` with only the sweep's module loaded; and
 # the same stopping before it writes its second chunk file, until it is killed.

@@ -5,10 +5,10 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
+from sweep_cli import CHILD_PYTHONPATH
 
 import rfjax
 from rfjax import Status
@@ -59,7 +59,7 @@ def test_the_shipped_build_learns_what_the_test_build_learns():
     # optimised build. The same problems in a process with the shipped settings: the same verdicts,
     # the gains and condition numbers to roundoff.
     code = "import json, sys, test_host; json.dump(test_host.learned_on_random_plants(), sys.stdout)"
-    env = {**os.environ, "XLA_FLAGS": "", "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    env = {**os.environ, "XLA_FLAGS": "", "PYTHONPATH": CHILD_PYTHONPATH}
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     shipped, here = json.loads(done.stdout), learned_on_random_plants()
