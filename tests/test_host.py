@@ -63,7 +63,8 @@ def test_the_shipped_build_learns_what_the_test_build_learns():
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     shipped, here = json.loads(done.stdout), learned_on_random_plants()
-    assert shipped["XLA_FLAGS"] == FUSION_EMITTERS_FLAG and "xla_backend_optimization_level=0" in here["XLA_FLAGS"]
+    # two builds: the shipped one there, the suite's (TEST_BUILD_FLAGS, or the caller's XLA_FLAGS) here
+    assert shipped["XLA_FLAGS"] == FUSION_EMITTERS_FLAG and here["XLA_FLAGS"] != shipped["XLA_FLAGS"]
     assert shipped["status"] == here["status"] and shipped["rank"] == here["rank"]
     assert Status.CONVERGED in here["status"] and set(here["status"]) != {Status.CONVERGED}  # noise 0, 1e-6, 1e-3
     K, K_here = np.array(shipped["K"]), np.array(here["K"])
