@@ -5,12 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sl
+from test_verdict import CONVERGED_BOUND
 
 import rfjax
 from rfjax import oracle, rollout, rotorcraft
 from rfjax.blocks import check_partition
 from rfjax.data import Block
-from rfjax.learner import Status
+from rfjax.experiments import verdict_study
+from rfjax.learner import DEFAULT_ACCURACY, Status
 from rfjax.rollout import collect_problems
 from rfjax.tracking import PAPER_Q, PAPER_R, TRACKING_BLOCKS
 
@@ -71,6 +73,36 @@ def test_a_partition_the_plant_does_not_have_is_never_converged():
         error = np.linalg.norm(result.K - K) / np.linalg.norm(K)
         assert result.status != Status.CONVERGED, (coupling, error)
         assert result.stats.error_estimate > 1e-6
+
+
+def test_a_partition_the_plant_nearly_has_is_converged_only_where_the_gain_is_right():
+    # Random block plants coupled across their partition, in A or in B, by 0 to 1e-2 (the coupled
+    # plant's optimal gain is the truth, which the blocks' gain misses by about the coupling): the
+    # verdict family of docs/verdict.md ("A partition the plant nearly has"), smaller.
+    rows = verdict_study.run_partitions(
+        seed=11, count=3, shapes=(((3, 2), (1, 1)),), episodes=(4,), noise=(0.0, 1e-8),
+        couplings=(0.0, 1e-7, 1e-6, 1e-5, 1e-4, 1e-2),
+    )  # fmt: skip
+    status = np.array([r["status"] for r in rows])
+    error = np.array([r["gain_error"] for r in rows])
+    estimate = np.array([r["error_estimate"] for r in rows])
+    coupling = np.array([r["coupling"] for r in rows])
+    converged = status == "converged"
+    assert np.all(error[converged] <= CONVERGED_BOUND * DEFAULT_ACCURACY), error[converged].max()
+    assert not np.any(converged & (error > 1e-4))
+    # A real test: uncoupled noise-free plants converge, and every coupling the gain feels above the accuracy is seen.
+    assert np.all(converged[(coupling == 0) & (np.array([r["noise"] for r in rows]) == 0)])
+    assert np.all(error[coupling >= 1e-5] > DEFAULT_ACCURACY) and not np.any(converged[coupling >= 1e-5])
+    assert {"A", "B"} <= {r["coupled"] for r, c in zip(rows, coupling) if c > 0}
+    # The estimate follows the coupling's error as it follows noise (test_verdict: within 30x either way).
+    judged = np.isfinite(estimate) & (estimate < 1e-3)
+    ratio = estimate[judged] / error[judged]
+    assert judged.sum() >= 10 and np.all((ratio > 1 / 30) & (ratio < 30)), ratio
+    # The command's summary (rfjax verdict --partitions) says the same.
+    summary = verdict_study.summarise_partitions(rows)
+    assert sum(summary["status_counts"].values()) == len(rows) and summary["status_counts"]["converged"] == converged.sum()
+    assert summary["converged_max_gain_error"] == error[converged].max()
+    assert [summary["by_coupling"][f"{c:g}"]["converged"] for c in (1e-5, 1e-4, 1e-2)] == [0, 0, 0]
 
 
 def test_channel_learner_matches_the_oracle():

@@ -10,7 +10,16 @@ estimate, and numpy's SVD of the same regressor (rank and condition number).
 
     rfjax verdict --out runs/verdict          # summary.json, rows.json and the figure
 
-The test suite runs a smaller family (tests/test_verdict.py) with the same code.
+A second family asks the same of the block learner on a partition the plant only nearly
+has: random block plants coupled across their partition, in A or in B, by a known amount
+from 0 to 1e-2, learned block by block (``learn_lqr(..., blocks=...)``) from 2 to 8
+episodes with noise 0 to 1e-6. Its truth is the coupled plant's own optimal gain, which
+the blocks' gain misses by about the coupling: `converged` must hold only where that miss
+is within the accuracy.
+
+    rfjax verdict --partitions --out runs/partitions   # partitions_summary.json, partitions_rows.json
+
+The test suite runs smaller families (tests/test_verdict.py, tests/test_blocks.py) with the same code.
 """
 
 from __future__ import annotations
@@ -33,6 +42,11 @@ WINDOWS = {
 NOISE_LEVELS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2)
 STATES = (2, 4, 6, 9, 12)
 REDRAWS = 20  # rounds of drawing again the plants whose truth the oracle cannot give (see family)
+# The partition family: (state counts, input counts) of the blocks; couplings across the partition; the data.
+PARTITION_SHAPES = (((3, 2), (1, 1)), ((4, 4, 2), (1, 2, 1)), ((2, 2, 2, 2), (1, 1, 1, 1)), ((6, 6, 4, 4), (1, 1, 1, 1)))
+COUPLINGS = (0.0, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+PARTITION_EPISODES = (2, 4, 8)
+PARTITION_NOISE = (0.0, 1e-8, 1e-6)
 
 
 class Family(NamedTuple):
@@ -211,6 +225,132 @@ def summarise(rows: list[dict]) -> dict:
     }
 
 
+class PartitionFamily(NamedTuple):
+    """Block plants ``[count]`` of one partition, each coupled across it by a known amount in A or in B."""
+
+    A: np.ndarray  # [count, n, n]
+    B: np.ndarray  # [count, n, m]
+    gamma: np.ndarray  # [count]
+    coupling: np.ndarray  # [count]  scale of the entries across the partition (coupling × standard normal)
+    coupled: np.ndarray  # [count]  "A" or "B": the matrix that couples the blocks
+    K_true: np.ndarray  # [count, m, n]  the coupled plant's optimal gain for Q = I, R = I at gamma
+    blocks: tuple  # the partition the learner is told, as rfjax.data.Block
+
+
+def _block_diagonal(rng, count: int, rows, cols) -> np.ndarray:
+    """``count`` block-diagonal matrices of standard normal blocks ``rows[k] × cols[k]``."""
+    out = np.zeros((count, sum(rows), sum(cols)))
+    for r0, c0, r, c in zip(np.cumsum((0, *rows)), np.cumsum((0, *cols)), rows, cols):
+        out[:, r0 : r0 + r, c0 : c0 + c] = rng.normal(size=(count, r, c))
+    return out
+
+
+def partition_family(seed: int, sizes, inputs, count: int, couplings=COUPLINGS) -> PartitionFamily:
+    """``count`` random plants per coupling level: blocks of ``sizes`` states and ``inputs`` inputs (standard
+    normal entries), coupled across the partition in A or in B (drawn for each plant) by that level times
+    standard normal entries, then shifted to an open-loop abscissa of -0.5 (K0 = 0 admissible for γ < 1);
+    γ uniform in [0, 1)."""
+    import rfjax
+    from rfjax.data import Block
+
+    rng = np.random.default_rng([seed, *sizes, *inputs])
+    n, m = sum(sizes), sum(inputs)
+    state_owner, input_owner = np.repeat(np.arange(len(sizes)), sizes), np.repeat(np.arange(len(inputs)), inputs)
+    coupling = np.repeat(np.asarray(couplings, float), count)
+    coupled = np.where(rng.integers(0, 2, coupling.size) == 0, "A", "B")
+    A = _block_diagonal(rng, coupling.size, sizes, sizes)
+    B = _block_diagonal(rng, coupling.size, sizes, inputs)
+    across_A = state_owner[:, None] != state_owner[None, :]  # the entries the partition says are zero
+    across_B = state_owner[:, None] != input_owner[None, :]
+    A += np.where(coupled == "A", coupling, 0.0)[:, None, None] * rng.normal(size=A.shape) * across_A
+    B += np.where(coupled == "B", coupling, 0.0)[:, None, None] * rng.normal(size=B.shape) * across_B
+    A -= (np.max(np.linalg.eigvals(A).real, axis=-1) + 0.5)[:, None, None] * np.eye(n)
+    gamma = rng.uniform(0.0, 1.0, coupling.size)
+    K_true = np.asarray(rfjax.discounted_lqr(A, B, np.eye(n), np.eye(m), gamma)[1])
+    blocks = tuple(
+        Block(tuple(range(s0, s0 + k)), tuple(range(u0, u0 + j)))
+        for s0, u0, k, j in zip(np.cumsum((0, *sizes)).tolist(), np.cumsum((0, *inputs)).tolist(), sizes, inputs)
+    )
+    return PartitionFamily(A, B, gamma, coupling, coupled, K_true, blocks)
+
+
+def evaluate_partition(f: PartitionFamily, key, episodes: int, noise: float) -> list[dict]:
+    """Learn every plant of ``f`` block by block from ``episodes`` episodes with measurement noise ``noise``."""
+    import rfjax
+
+    n, m = f.B.shape[-2:]
+    result = rfjax.learn_lqr(
+        f.A, f.B, np.eye(n), np.eye(m), f.gamma, key=key, blocks=f.blocks, episodes=episodes,
+        measurement_noise=rfjax.MeasurementNoise(noise, noise, noise) if noise > 0 else None,
+    )  # fmt: skip
+    error = np.asarray(rfjax.oracle.gain_error(result.K, f.K_true))
+    shape = "+".join(str(len(b.states)) for b in f.blocks), "+".join(str(len(b.inputs)) for b in f.blocks)
+    return [
+        {
+            "states": shape[0],
+            "inputs": shape[1],
+            "coupling": float(f.coupling[i]),
+            "coupled": str(f.coupled[i]),
+            "episodes": episodes,
+            "noise": noise,
+            "gamma": float(f.gamma[i]),
+            "status": rfjax.status_name(result.status[i]),
+            "block_statuses": [rfjax.status_name(part.status[i]) for part in result.blocks],
+            "gain_error": float(error[i]),
+            "error_estimate": float(result.stats.error_estimate[i]),
+        }
+        for i in range(f.A.shape[0])
+    ]
+
+
+def run_partitions(seed: int = 0, count: int = 8, shapes=PARTITION_SHAPES, episodes=PARTITION_EPISODES,
+                   noise=PARTITION_NOISE, couplings=COUPLINGS) -> list[dict]:  # fmt: skip
+    """The partition family: every shape's plants (:func:`partition_family`), learned with every data setting."""
+    import jax
+
+    rows = []
+    for s, (sizes, inputs) in enumerate(shapes):
+        f = partition_family(seed, sizes, inputs, count, couplings)
+        for e, count_e in enumerate(episodes):
+            for k, level in enumerate(noise):
+                key = jax.random.fold_in(jax.random.PRNGKey(seed), 100 * s + 10 * e + k)
+                rows.extend(evaluate_partition(f, key, count_e, level))
+        jax.clear_caches()  # each shape compiles its own programs (see run_family)
+    return rows
+
+
+def summarise_partitions(rows: list[dict], accuracy: float = 1e-6) -> dict:
+    """What `converged` guarantees on a partition the plant nearly has, overall and by coupling."""
+    err = np.array([r["gain_error"] for r in rows])
+    est = np.array([r["error_estimate"] for r in rows])
+    converged = np.array([r["status"] == "converged" for r in rows])
+    coupling = np.array([r["coupling"] for r in rows])
+    judged = np.isfinite(est) & (est < 1e-3) & (err > 0)
+    ratio = est[judged] / err[judged]
+    return {
+        "problems": len(rows),
+        "status_counts": {str(s): int(n) for s, n in zip(*np.unique([r["status"] for r in rows], return_counts=True))},
+        "converged_max_gain_error": float(np.max(err[converged])) if converged.any() else None,
+        "converged_with_error_above_accuracy": int(np.sum(converged & (err > accuracy))),
+        "converged_with_error_above_1e-4": int(np.sum(converged & (err > 1e-4))),
+        "estimate_over_error_below_1e-3": {
+            "min": float(ratio.min()),
+            "median": float(np.median(ratio)),
+            "max": float(ratio.max()),
+            "problems": int(ratio.size),
+        },
+        "by_coupling": {
+            f"{level:g}": {
+                "problems": int(np.sum(pick := coupling == level)),
+                "converged": int(np.sum(converged[pick])),
+                "median_gain_error": float(np.median(err[pick])),
+                "max_converged_gain_error": float(np.max(err[pick & converged])) if (pick & converged).any() else None,
+            }
+            for level in sorted(set(coupling))
+        },
+    }
+
+
 def plot(rows: list[dict], out: Path) -> list[str]:
     import matplotlib
 
@@ -261,20 +401,37 @@ def plot(rows: list[dict], out: Path) -> list[str]:
 
 def configure(parser) -> None:
     parser.add_argument("--out", default="runs/verdict", help="output directory (default: runs/verdict)")
-    parser.add_argument("--count", type=int, default=20, help="problems per (n, window) group (default: 20)")
+    parser.add_argument(
+        "--count", type=int, default=None,
+        help="problems per (n, window) group (default: 20); with --partitions, plants per partition and coupling (8)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="seed of the family (default: 0)")
+    parser.add_argument(
+        "--partitions", action="store_true",
+        help="the block learner on block plants coupled across their partition by 0 to 1e-2, instead of the plant family",
+    )  # fmt: skip
 
 
 def run(args) -> int:
     from rfjax.experiments._options import UsageError
 
-    if args.count < 1:
-        raise UsageError(f"--count: must be an integer >= 1, got {args.count}")
+    count = (8 if args.partitions else 20) if args.count is None else args.count
+    if count < 1:
+        raise UsageError(f"--count: must be an integer >= 1, got {count}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    rows = run_family(args.seed, args.count)
-    summary = {"seed": args.seed, "count_per_group": args.count, **summarise(rows), "seconds": time.perf_counter() - start}
+    if args.partitions:
+        rows = run_partitions(args.seed, count)
+        summary = {"seed": args.seed, "count_per_coupling": count, **summarise_partitions(rows)}
+        summary["seconds"] = time.perf_counter() - start
+        (out / "partitions_rows.json").write_text(json.dumps(rows, indent=1))
+        (out / "partitions_summary.json").write_text(json.dumps(summary, indent=2))
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+        return 0
+    rows = run_family(args.seed, count)
+    summary = {"seed": args.seed, "count_per_group": count, **summarise(rows), "seconds": time.perf_counter() - start}
     summary["figures"] = plot(rows, out)
     (out / "rows.json").write_text(json.dumps(rows, indent=1))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
