@@ -28,7 +28,8 @@ The verdict (:class:`Status`, :class:`LearnStats`) is read off T(K) at the retur
 its singular values give ``rank`` and ``cond`` (estimated from triangular solves when
 clearly full rank, exact by an SVD of the small triangle otherwise), its null space the
 entries of K that the data determine (``identifiable``), and its inverse with the fit's
-residual the gain's forward-error estimate. Nothing of the model enters.
+residual the gain's forward-error estimate, which stands only where the learned value
+matrix is semidefinite to within its own error (:func:`_finish`). Nothing of the model enters.
 """
 
 from __future__ import annotations
@@ -656,9 +657,10 @@ def _learn_qr(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol, 
     tri, theta = evaluate(K)
     rows_used = data.delta_xx.shape[0]
     verdict, residual = _verdict_from_triangle(tri, rows_used, K, R, nv, rank_rtol, theta)
+    P_sd = _triangle_value_sd(tri, residual, rows_used - theta.size)
     tri0, theta0 = evaluate(K0)
     P0_sd = _triangle_value_sd(tri0, _triangle_residual(tri0, theta0), rows_used - theta0.size)
-    return _finish(data, finite, K, unvech(theta[:nv], n), unvech(theta0[:nv], n), P0_sd, it, change, history,
+    return _finish(data, finite, K, unvech(theta[:nv], n), P_sd, unvech(theta0[:nv], n), P0_sd, it, change, history,
                    verdict, residual / tri.b_norm, R, tol, accuracy)  # fmt: skip
 
 
@@ -701,10 +703,11 @@ def _learn_qr_fast(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_r
         & jnp.all(jnp.isfinite(K))
     )
     P = unvech(theta[:nv], n)
+    P_sd = _triangle_value_sd(tri, residual, rows_used - theta.size)
     if line_search:  # and plain steps decide what a line search does not settle
         admissible = _admissible(P, verdict.value_determined, verdict.error_estimate, FIXED_POINT_RTOL)
         sound = sound & admissible & (change <= tol)
-    result = _finish(data, finite, K, P, unvech(theta0[:nv], n), P0_sd, it, change, history, verdict,
+    result = _finish(data, finite, K, P, P_sd, unvech(theta0[:nv], n), P0_sd, it, change, history, verdict,
                      residual / tri.b_norm, R, tol, accuracy)  # fmt: skip
     return result, sound
 
@@ -734,21 +737,36 @@ def _learn_svd(data: BellmanData, R, K0, *, max_iters, tol, accuracy, rank_rtol,
     residual = jnp.linalg.norm(M @ theta - b)
     verdict = _assess(M / c, c, sv, Vt, keep, sv[0] / sv[-1], residual, M.shape[0], K, R, nv)
     theta0, (M0, b0, c0, sv0, Vt0, keep0) = evaluate(K0)
-    sigma0 = _noise_level(jnp.linalg.norm(M0 @ theta0 - b0), M0.shape[0] - jnp.sum(keep0))
 
-    def P0_sd(g):  # Cov(θ_c) = σ² V Σ⁻² Vᵀ over the kept directions (θ = θ_c / c)
-        return sigma0 * jnp.linalg.norm(
-            jnp.where(keep0, 1.0 / jnp.where(keep0, sv0, 1.0), 0.0) * (Vt0[:, :nv] @ (g / c0[:nv]))
-        )
+    def value_sd(residual, M, c, sv, Vt, keep):  # g ↦ σ ‖·‖ of Cov(θ_c) = σ² V Σ⁻² Vᵀ over the kept directions
+        sigma = _noise_level(residual, M.shape[0] - jnp.sum(keep))
+        return lambda g: (
+            sigma * jnp.linalg.norm(jnp.where(keep, 1.0 / jnp.where(keep, sv, 1.0), 0.0) * (Vt[:, :nv] @ (g / c[:nv])))
+        )  # (θ = θ_c / c)
 
-    return _finish(data, finite, K, unvech(theta[:nv], n), unvech(theta0[:nv], n), P0_sd, it, change, history,
+    P_sd = value_sd(residual, M, c, sv, Vt, keep)
+    P0_sd = value_sd(jnp.linalg.norm(M0 @ theta0 - b0), M0, c0, sv0, Vt0, keep0)
+    return _finish(data, finite, K, unvech(theta[:nv], n), P_sd, unvech(theta0[:nv], n), P0_sd, it, change, history,
                    verdict, residual / jnp.linalg.norm(b), R, tol, accuracy)  # fmt: skip
 
 
-def _finish(data, finite, K, P, P0, P0_sd, it, change, history, verdict: _Verdict, residual, R, tol,
+def _finish(data, finite, K, P, P_sd, P0, P0_sd, it, change, history, verdict: _Verdict, residual, R, tol,
             accuracy) -> LearnResult:  # fmt: skip
-    """The LearnResult of a learned problem; K0 judged admissible from its value P0 and P0's error (``P0_sd``)."""
+    """The LearnResult of a learned problem; K0 judged admissible from its value P0 and P0's error (``P0_sd``).
+
+    The returned gain is judged the same way, from its value P and P's error (``P_sd``): a
+    stabilising gain's value matrix is semidefinite. Plain steps from an admissible K0 stay
+    stabilising in exact arithmetic, but on data too noisy for the problem they can leave (a
+    first step far too large, evaluated from the data inaccurately) and settle on a
+    non-stabilising solution of the data's equations, whose error the first-order estimate
+    does not see (a 6-state channel at γ = 0.1 with noise 1e-6: error 0.42, estimate 3.5e-4,
+    the value's eigenvalues down to -15 against 0.29 at the top; docs/verdict.md). Where the
+    value is indefinite beyond its own error, the gain's error is unknown: the estimate is
+    infinite, and the status never ``converged``.
+    """
     admissible = _admissible(P0, verdict.value_determined, verdict.error_estimate, value_sd=P0_sd)
+    stabilising = _admissible(P, verdict.value_determined, verdict.error_estimate, value_sd=P_sd)
+    verdict = verdict._replace(error_estimate=jnp.where(stabilising, verdict.error_estimate, jnp.inf))
     status = _decide(finite, data.max_abs_state > DIVERGENCE_LIMIT, admissible, verdict, change, tol, accuracy, K)
     bad = status == Status.NON_FINITE
     stats = LearnStats(

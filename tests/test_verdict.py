@@ -235,6 +235,28 @@ def test_admissibility_is_judged_within_the_value_matrix_own_error():
     assert not np.any(status == Status.CONVERGED)
 
 
+def test_a_non_stabilising_fixed_point_of_noisy_data_has_an_unknown_error():
+    # Ten random followers at γ = 0.1, their channels learned from 4 episodes with noise 1e-6. One
+    # channel's first step from K0 = 0 is a gain far too large, evaluated inaccurately, and policy
+    # iteration settles on a non-stabilising solution of the data's equations: the whole gain 36 %
+    # off, its value matrix indefinite far beyond its own error. Its first-order estimate said
+    # 1e-3 (docs/verdict.md); the error is unknown. The others' value matrices dip below zero by
+    # less than their error, and their estimates stand.
+    params = rotorcraft.sample(jax.random.PRNGKey(3), 2)
+    noise = rfjax.MeasurementNoise(1e-6, 1e-6, 1e-6)
+    settings = rfjax.tracking.CHANNEL_SETTINGS._replace(episodes=4)
+    result, _ = rfjax.learn_tracking(params, [0.1], key=jax.random.PRNGKey(3), settings=settings, measurement_noise=noise)
+    A, B, C = rotorcraft.matrices(params)
+    truth = rfjax.oracle.tracking_lqr(A, B, C, rfjax.tracking.PAPER_Q, rfjax.tracking.PAPER_R, 0.1).K
+    error = np.asarray(rfjax.oracle.gain_error(result.K[..., 0, :, :], truth))
+    estimate = np.asarray(result.stats.error_estimate[..., 0])
+    assert np.all(np.asarray(result.status) == Status.ILL_CONDITIONED)
+    wrong = error > 0.1
+    assert wrong.sum() == 1 and np.all(np.isinf(estimate[wrong]))
+    ratio = estimate[~wrong] / error[~wrong]
+    assert np.all((ratio > 1 / 30) & (ratio < 30)), ratio
+
+
 def test_check_raises_with_the_fix_and_statuses_carry_messages():
     A = np.array([[[-1.0, 0.5], [0.0, -2.0]]] * 2)
     A[1, 0, 0] = np.inf
