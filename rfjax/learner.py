@@ -759,8 +759,8 @@ def _finish(data, finite, K, P, P_sd, P0, P0_sd, it, change, history, verdict: _
     stabilising in exact arithmetic, but on data too noisy for the problem they can leave (a
     first step far too large, evaluated from the data inaccurately) and settle on a
     non-stabilising solution of the data's equations, whose error the first-order estimate
-    does not see (a 6-state channel at γ = 0.1 with noise 1e-6: error 0.42, estimate 3.5e-4,
-    the value's eigenvalues down to -15 against 0.29 at the top; docs/verdict.md). Where the
+    does not see (a follower at γ = 0.1 with noise 1e-6: its gain 36 % off, estimated at 1.8e-3,
+    its y channel's value eigenvalues down to -39.8 against 1.88 at the top; docs/verdict.md). Where the
     value is indefinite beyond its own error, the gain's error is unknown: the estimate is
     infinite, and the status never ``converged``.
     """
