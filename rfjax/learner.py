@@ -764,6 +764,8 @@ def _finish(data, finite, K, P, P_sd, P0, P0_sd, it, change, history, verdict: _
     value is indefinite beyond its own error, the gain's error is unknown: the estimate is
     infinite, and the status never ``converged``.
     """
+    # K0 is judged with the first-order estimate, before an unknown error makes it infinite (an
+    # infinite margin would pass every K0).
     admissible = _admissible(P0, verdict.value_determined, verdict.error_estimate, value_sd=P0_sd)
     stabilising = _admissible(P, verdict.value_determined, verdict.error_estimate, value_sd=P_sd)
     verdict = verdict._replace(error_estimate=jnp.where(stabilising, verdict.error_estimate, jnp.inf))

@@ -284,11 +284,11 @@ def evaluate_partition(f: PartitionFamily, key, episodes: int, noise: float) -> 
         measurement_noise=rfjax.MeasurementNoise(noise, noise, noise) if noise > 0 else None,
     )  # fmt: skip
     error = np.asarray(rfjax.oracle.gain_error(result.K, f.K_true))
-    shape = "+".join(str(len(b.states)) for b in f.blocks), "+".join(str(len(b.inputs)) for b in f.blocks)
+    states, inputs = ("+".join(str(len(getattr(b, field))) for b in f.blocks) for field in ("states", "inputs"))
     return [
         {
-            "states": shape[0],
-            "inputs": shape[1],
+            "states": states,
+            "inputs": inputs,
             "coupling": float(f.coupling[i]),
             "coupled": str(f.coupled[i]),
             "episodes": episodes,
@@ -422,19 +422,16 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     if args.partitions:
-        rows = run_partitions(args.seed, count)
+        rows, prefix = run_partitions(args.seed, count), "partitions_"
         summary = {"seed": args.seed, "count_per_coupling": count, **summarise_partitions(rows)}
-        summary["seconds"] = time.perf_counter() - start
-        (out / "partitions_rows.json").write_text(json.dumps(rows, indent=1))
-        (out / "partitions_summary.json").write_text(json.dumps(summary, indent=2))
-        json.dump(summary, sys.stdout, indent=2)
-        print()
-        return 0
-    rows = run_family(args.seed, count)
-    summary = {"seed": args.seed, "count_per_group": count, **summarise(rows), "seconds": time.perf_counter() - start}
-    summary["figures"] = plot(rows, out)
-    (out / "rows.json").write_text(json.dumps(rows, indent=1))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    else:
+        rows, prefix = run_family(args.seed, count), ""
+        summary = {"seed": args.seed, "count_per_group": count, **summarise(rows)}
+    summary["seconds"] = time.perf_counter() - start
+    if not args.partitions:
+        summary["figures"] = plot(rows, out)
+    (out / f"{prefix}rows.json").write_text(json.dumps(rows, indent=1))
+    (out / f"{prefix}summary.json").write_text(json.dumps(summary, indent=2))
     json.dump(summary, sys.stdout, indent=2)
     print()
     return 0
